@@ -1,0 +1,1 @@
+"""Warp kernels of warp-accel, one module per structure; shared math in ``geometry``."""

@@ -1,0 +1,276 @@
+"""Shared device math: the ray record, the hit record, the ray-triangle tests, ray-box and
+triangle-box tests. Every structure uses these, so each idea exists exactly once."""
+
+import warp as wp
+
+# Below this magnitude a direction component is treated as +0: the reciprocal becomes +BIG_INV and
+# every side/step decision derives from the sign of the reciprocal (never from the sign of -0.0).
+TINY_DIR = wp.constant(1.0e-30)
+BIG_INV = wp.constant(1.0e30)
+INF = wp.constant(float("inf"))
+# pbrt's 1 + 2*gamma(3): widening of slab t_far so that rounding never drops a box the ray touches.
+SLAB_PAD = wp.constant(1.0 + 2.0 * 3.0 * 5.96e-8 / (1.0 - 3.0 * 5.96e-8))
+
+
+@wp.struct
+class Ray:
+    """A ray with everything the traversals and the watertight test precompute once per ray."""
+
+    o: wp.vec3
+    d: wp.vec3
+    inv_d: wp.vec3  # reciprocal with |d| < TINY_DIR mapped to +BIG_INV
+    kx: int  # watertight test: permuted axes (kz = dominant axis of d)
+    ky: int
+    kz: int
+    sx: float  # shear constants
+    sy: float
+    sz: float
+
+
+@wp.struct
+class Hit:
+    """Result of one query. t = +inf and prim = -1 on a miss; u, v weight vertices 1 and 2;
+    cost counts visited cells/nodes plus triangles tested (for the cost heatmap)."""
+
+    t: float
+    prim: int
+    u: float
+    v: float
+    cost: int
+
+
+@wp.struct
+class Triangles:
+    """Triangle storage shared by all structures: 3 vec3 per triangle.
+    fast == 0: (v0, v1, v2) for the watertight test; fast == 1: (v0, e1 = v1 - v0, e2 = v2 - v0)
+    precomputed for Moller-Trumbore."""
+
+    data: wp.array(dtype=wp.vec3)
+    fast: int
+
+
+@wp.func
+def safe_inv(x: float):
+    if wp.abs(x) < TINY_DIR:
+        return BIG_INV
+    return 1.0 / x
+
+
+@wp.func
+def make_ray(o: wp.vec3, d: wp.vec3) -> Ray:
+    r = Ray()
+    r.o = o
+    r.d = d
+    r.inv_d = wp.vec3(safe_inv(d[0]), safe_inv(d[1]), safe_inv(d[2]))
+    ax = wp.abs(d[0])
+    ay = wp.abs(d[1])
+    az = wp.abs(d[2])
+    kz = int(0)
+    if ay > ax and ay >= az:
+        kz = 1
+    elif az > ax and az > ay:
+        kz = 2
+    kx = (kz + 1) % 3
+    ky = (kx + 1) % 3
+    if d[kz] < 0.0:
+        tmp = kx
+        kx = ky
+        ky = tmp
+    r.kx = kx
+    r.ky = ky
+    r.kz = kz
+    dz = d[kz]
+    if dz == 0.0:
+        # zero or NaN direction: every test must miss; NaN shear guarantees it
+        dz = wp.nan
+    r.sx = d[kx] / dz
+    r.sy = d[ky] / dz
+    r.sz = 1.0 / dz
+    return r
+
+
+@wp.func
+def ray_valid(ray: Ray) -> bool:
+    """False for NaN/inf components or a zero direction: such rays are a defined miss."""
+    for k in range(3):
+        if not (wp.abs(ray.o[k]) < INF and wp.abs(ray.d[k]) < INF):
+            return False
+    return wp.abs(ray.d[0]) + wp.abs(ray.d[1]) + wp.abs(ray.d[2]) > 0.0
+
+
+@wp.func
+def empty_hit() -> Hit:
+    h = Hit()
+    h.t = INF
+    h.prim = -1
+    h.u = 0.0
+    h.v = 0.0
+    h.cost = 0
+    return h
+
+
+@wp.func
+def intersect_watertight(ray: Ray, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, tmin: float, tmax: float):
+    """Woop, Benthin, Wald 2013. Returns (t, u, v); t = +inf on a miss; a hit needs tmin <= t < tmax.
+    Edge/vertex cases (a zero barycentric) are redone in float64, so shared edges never leak."""
+    a = v0 - ray.o
+    b = v1 - ray.o
+    c = v2 - ray.o
+    az_ = a[ray.kz]
+    bz_ = b[ray.kz]
+    cz_ = c[ray.kz]
+    ax = a[ray.kx] - ray.sx * az_
+    ay = a[ray.ky] - ray.sy * az_
+    bx = b[ray.kx] - ray.sx * bz_
+    by = b[ray.ky] - ray.sy * bz_
+    cx = c[ray.kx] - ray.sx * cz_
+    cy = c[ray.ky] - ray.sy * cz_
+    uu = cx * by - cy * bx
+    vv = ax * cy - ay * cx
+    ww = bx * ay - by * ax
+    if uu == 0.0 or vv == 0.0 or ww == 0.0:
+        cxd = wp.float64(cx)
+        cyd = wp.float64(cy)
+        bxd = wp.float64(bx)
+        byd = wp.float64(by)
+        axd = wp.float64(ax)
+        ayd = wp.float64(ay)
+        uu = float(cxd * byd - cyd * bxd)
+        vv = float(axd * cyd - ayd * cxd)
+        ww = float(bxd * ayd - byd * axd)
+    miss = wp.vec3(INF, 0.0, 0.0)
+    if (uu < 0.0 or vv < 0.0 or ww < 0.0) and (uu > 0.0 or vv > 0.0 or ww > 0.0):
+        return miss
+    det = uu + vv + ww
+    if not (det != 0.0):  # also rejects NaN
+        return miss
+    tt = (uu * ray.sz * az_ + vv * ray.sz * bz_ + ww * ray.sz * cz_) / det
+    if not (tt >= tmin and tt < tmax):
+        return miss
+    return wp.vec3(tt, vv / det, ww / det)
+
+
+@wp.func
+def intersect_fast(ray: Ray, v0: wp.vec3, e1: wp.vec3, e2: wp.vec3, tmin: float, tmax: float):
+    """Moller-Trumbore on precomputed edges: faster, but may leak through shared edges."""
+    miss = wp.vec3(INF, 0.0, 0.0)
+    p = wp.cross(ray.d, e2)
+    det = wp.dot(e1, p)
+    if not (wp.abs(det) > 1.0e-30):
+        return miss
+    inv = 1.0 / det
+    s = ray.o - v0
+    u = wp.dot(s, p) * inv
+    if u < 0.0 or u > 1.0:
+        return miss
+    q = wp.cross(s, e1)
+    v = wp.dot(ray.d, q) * inv
+    if v < 0.0 or u + v > 1.0:
+        return miss
+    tt = wp.dot(e2, q) * inv
+    if not (tt >= tmin and tt < tmax):
+        return miss
+    return wp.vec3(tt, u, v)
+
+
+@wp.func
+def intersect_triangle(tris: Triangles, ray: Ray, prim: int, tmin: float, tmax: float):
+    """The one ray-triangle entry point: (t, u, v), t = +inf on a miss."""
+    base = prim * 3
+    p0 = tris.data[base]
+    p1 = tris.data[base + 1]
+    p2 = tris.data[base + 2]
+    if tris.fast != 0:
+        return intersect_fast(ray, p0, p1, p2, tmin, tmax)
+    return intersect_watertight(ray, p0, p1, p2, tmin, tmax)
+
+
+@wp.func
+def test_prim(tris: Triangles, ray: Ray, prim: int, tmin: float, best: Hit) -> Hit:
+    """Tests one primitive on [tmin, best.t) and returns the updated best hit (cost += 1)."""
+    r = intersect_triangle(tris, ray, prim, tmin, best.t)
+    out = best
+    out.cost = best.cost + 1
+    if r[0] < best.t:
+        out.t = r[0]
+        out.u = r[1]
+        out.v = r[2]
+        out.prim = prim
+    return out
+
+
+@wp.func
+def ray_box(ray: Ray, bmin: wp.vec3, bmax: wp.vec3, tmin: float, tmax: float):
+    """Slab test on the reciprocal direction; returns (t0, t1) clipped to [tmin, tmax];
+    empty (t0 > t1) when missed. t_far is widened by SLAB_PAD (pbrt) so touching is never lost."""
+    t0 = tmin
+    t1 = tmax
+    for k in range(3):
+        ta = (bmin[k] - ray.o[k]) * ray.inv_d[k]
+        tb = (bmax[k] - ray.o[k]) * ray.inv_d[k]
+        tn = wp.min(ta, tb)
+        tf = wp.max(ta, tb) * SLAB_PAD
+        # NaN (0 * BIG_INV cannot happen; NaN origins can) makes the comparisons false -> empty
+        if tn > t0:
+            t0 = tn
+        if tf < t1:
+            t1 = tf
+        if not (tn == tn and tf == tf):
+            t0 = INF
+    return wp.vec2(t0, t1)
+
+
+@wp.func
+def triangle_box_overlap(v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, bmin: wp.vec3, bmax: wp.vec3) -> bool:
+    """Akenine-Moller separating-axis test, conservative: the box is inflated by a relative slack
+    (a missing reference is a hole, an extra one only costs a test). Touching counts as overlap."""
+    c = (bmin + bmax) * 0.5
+    hh = (bmax - bmin) * 0.5
+    scale = wp.max(wp.max(wp.abs(c[0]), wp.abs(c[1])), wp.abs(c[2])) + wp.max(wp.max(hh[0], hh[1]), hh[2])
+    slack = scale * 1.0e-6
+    h = hh + wp.vec3(slack, slack, slack)
+    a = v0 - c
+    b = v1 - c
+    d = v2 - c
+    # box axes
+    for k in range(3):
+        lo = wp.min(wp.min(a[k], b[k]), d[k])
+        hi = wp.max(wp.max(a[k], b[k]), d[k])
+        if lo > h[k] or hi < -h[k]:
+            return False
+    e0 = b - a
+    e1 = d - b
+    e2 = a - d
+    # plane of the triangle
+    n = wp.cross(e0, e1)
+    rad = h[0] * wp.abs(n[0]) + h[1] * wp.abs(n[1]) + h[2] * wp.abs(n[2])
+    dist = wp.dot(n, a)
+    if wp.abs(dist) > rad * (1.0 + 1.0e-6) + 1.0e-30:
+        return False
+    # nine edge x axis tests
+    for i in range(3):
+        e = e0
+        if i == 1:
+            e = e1
+        if i == 2:
+            e = e2
+        for k in range(3):
+            axis = wp.vec3(0.0, 0.0, 0.0)
+            axis[k] = 1.0
+            ax = wp.cross(axis, e)
+            pa = wp.dot(ax, a)
+            pb = wp.dot(ax, b)
+            pd = wp.dot(ax, d)
+            lo = wp.min(wp.min(pa, pb), pd)
+            hi = wp.max(wp.max(pa, pb), pd)
+            r = h[0] * wp.abs(ax[0]) + h[1] * wp.abs(ax[1]) + h[2] * wp.abs(ax[2])
+            r = r * (1.0 + 1.0e-6) + 1.0e-30
+            if lo > r or hi < -r:
+                return False
+    return True
+
+
+@wp.func
+def triangle_vertex(verts: wp.array(dtype=wp.vec3), prim: int, k: int) -> wp.vec3:
+    """Vertex k of triangle prim in the scene's flat per-triangle layout (3 vec3 per triangle)."""
+    return verts[prim * 3 + k]

@@ -1,0 +1,27 @@
+"""warp-accel: ray-tracing acceleration structures as NVIDIA Warp kernels.
+
+    import warp_accel as wa
+    scene = wa.load_scene("x.ply")
+    accel = wa.build(scene, "uniform_grid", device="cpu")
+    hits = accel.trace(origins, directions)
+"""
+
+import warp as _wp
+
+_wp.config.quiet = True
+_wp.init()
+
+from .accel import Accel, Hits, build, kinds, register  # noqa: E402
+from .scene import Scene, load_scene, scenes_dir  # noqa: E402
+
+from . import brute_force as _brute_force  # noqa: E402,F401
+from . import warp_mesh as _warp_mesh  # noqa: E402,F401
+
+for _name in ("uniform_grid", "two_level_grid", "irregular_grid", "bvh", "kdtree"):
+    try:
+        __import__(f"{__name__}.{_name}")
+    except ModuleNotFoundError as _e:  # a structure not written yet
+        if _e.name != f"{__name__}.{_name}":
+            raise
+
+__all__ = ["Accel", "Hits", "Scene", "build", "kinds", "load_scene", "register", "scenes_dir"]

@@ -8,11 +8,13 @@
 
 import warp as _wp
 
-_wp.config.quiet = True
+# keep test and benchmark output readable: no greeting, no per-module load lines
+_wp.config.log_level = _wp.LOG_WARNING
 _wp.init()
 
 from .accel import Accel, Hits, build, kinds, register  # noqa: E402
 from .scene import Scene, load_scene, scenes_dir  # noqa: E402
+from .compare import Comparison, Oracle, compare  # noqa: E402
 
 from . import brute_force as _brute_force  # noqa: E402,F401
 from . import warp_mesh as _warp_mesh  # noqa: E402,F401
@@ -24,4 +26,4 @@ for _name in ("uniform_grid", "two_level_grid", "irregular_grid", "bvh", "kdtree
         if _e.name != f"{__name__}.{_name}":
             raise
 
-__all__ = ["Accel", "Hits", "Scene", "build", "kinds", "load_scene", "register", "scenes_dir"]
+__all__ = ["Accel", "Comparison", "Hits", "Oracle", "Scene", "build", "compare", "kinds", "load_scene", "register", "scenes_dir"]

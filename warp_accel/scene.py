@@ -47,9 +47,9 @@ class Scene:
             raise ValueError(f"faces contain negative index {int(f.min())}")
         if f.max() >= v.shape[0]:
             raise ValueError(f"faces index vertex {int(f.max())} but there are only {v.shape[0]} vertices")
-        v32 = v.astype(np.float32)
-        if not np.all(np.isfinite(v32)):
+        if np.abs(v).max() > np.finfo(np.float32).max:
             raise ValueError("vertices overflow float32")
+        v32 = v.astype(np.float32)
         if f.shape[0] * 3 >= 2**31:
             raise ValueError("too many triangles for int32 indices")
         self.name = name

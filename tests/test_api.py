@@ -1,0 +1,178 @@
+"""Public API: validation of bad input, loaders, registry, threading, reference conventions."""
+
+import os
+
+import numpy as np
+import pytest
+import trimesh
+import warp as wp
+
+import warp_accel as wa
+from conftest import ALL_KINDS, STRUCTURE_KINDS
+
+TRI_V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
+TRI_F = np.array([[0, 1, 2]], np.int32)
+
+
+def test_kinds_registered():
+    k = wa.kinds()
+    assert k[0] == "warp_mesh" and "brute_force" in k
+    with pytest.raises(ValueError, match="unknown structure kind"):
+        wa.build(wa.Scene(TRI_V, TRI_F), "no_such_kind")
+
+
+@pytest.mark.parametrize(
+    "v,f,exc,msg",
+    [
+        (np.array([[0, 0, np.nan], [1, 0, 0], [0, 1, 0]], np.float32), TRI_F, ValueError, "NaN or inf"),
+        (np.array([[0, 0, np.inf], [1, 0, 0], [0, 1, 0]], np.float32), TRI_F, ValueError, "NaN or inf"),
+        (TRI_V, np.array([[0, 1, 3]]), ValueError, "only 3 vertices"),
+        (TRI_V, np.array([[0, -1, 2]]), ValueError, "negative"),
+        (TRI_V[:, :2], TRI_F, ValueError, "shape"),
+        (TRI_V, np.array([[0, 1]]), ValueError, "shape"),
+        (TRI_V.astype(np.int32), TRI_F, TypeError, "floating point"),
+        (TRI_V, TRI_F.astype(np.float32), TypeError, "integers"),
+        (TRI_V, np.zeros((0, 3), np.int32), ValueError, "empty"),
+        (np.zeros((0, 3), np.float32), TRI_F, ValueError, "empty"),
+        ("vertices", TRI_F, TypeError, "numpy array"),
+        (np.full((3, 3), 1e39), TRI_F, ValueError, "float32"),
+    ],
+)
+def test_scene_rejects_bad_input(v, f, exc, msg):
+    with pytest.raises(exc, match=msg):
+        wa.Scene(v, f)
+
+
+def test_scene_accepts_warp_arrays():
+    s = wa.Scene(wp.array(TRI_V, dtype=wp.vec3), wp.array(TRI_F.reshape(-1), dtype=wp.int32))
+    assert s.num_triangles == 1 and s.vertices.shape == (3, 3)
+
+
+@pytest.mark.parametrize("kind", ALL_KINDS)
+def test_trace_rejects_bad_rays(kind):
+    accel = wa.build(wa.Scene(TRI_V, TRI_F), kind)
+    o = np.array([[0.2, 0.2, 1.0]], np.float32)
+    d = np.array([[0.0, 0.0, -1.0]], np.float32)
+    with pytest.raises(ValueError, match="zero"):
+        accel.trace(o, np.zeros((1, 3), np.float32))
+    with pytest.raises(ValueError, match="NaN"):
+        accel.trace(o, np.array([[np.nan, 0, 1]], np.float32))
+    with pytest.raises(ValueError, match="NaN"):
+        accel.trace(np.array([[np.nan, 0, 1]], np.float32), d)
+    with pytest.raises(ValueError, match="tmin > tmax"):
+        accel.trace(o, d, tmin=2.0, tmax=1.0)
+    with pytest.raises(ValueError, match="shape"):
+        accel.trace(o[:, :2], d)
+    with pytest.raises(ValueError, match="rows"):
+        accel.trace(np.repeat(o, 2, 0), d)
+    with pytest.raises(TypeError, match="floating point"):
+        accel.trace(o.astype(np.int32), d)
+    with pytest.raises(ValueError, match="tmax"):
+        accel.trace(o, d, tmax=np.ones(3))
+    with pytest.raises(ValueError, match="threads"):
+        accel.trace(o, d, threads=0)
+    h = accel.trace(o, d)
+    assert h.prim[0] == 0 and abs(h.t[0] - 1.0) < 1e-6
+    assert abs(h.u[0] - 0.2) < 1e-6 and abs(h.v[0] - 0.2) < 1e-6
+
+
+@pytest.mark.parametrize("kind", STRUCTURE_KINDS)
+def test_unknown_parameter_rejected(kind):
+    with pytest.raises(TypeError, match="unknown parameters"):
+        wa.build(wa.Scene(TRI_V, TRI_F), kind, no_such_param=1)
+    with pytest.raises(ValueError, match="triangle_test"):
+        wa.build(wa.Scene(TRI_V, TRI_F), kind, triangle_test="sloppy")
+
+
+@pytest.mark.parametrize("kind", ALL_KINDS)
+def test_threads_give_identical_results(kind):
+    rng = np.random.default_rng(0)
+    v = rng.random((600, 3)).astype(np.float32)
+    f = rng.integers(0, 600, (200, 3))
+    s = wa.Scene(v, f)
+    accel = wa.build(s, kind)
+    o = rng.random((5000, 3)).astype(np.float32)
+    d = rng.normal(size=(5000, 3)).astype(np.float32)
+    h1 = accel.trace(o, d, threads=1)
+    h2 = accel.trace(o, d, threads=2)
+    h4 = accel.trace(o, d, threads=4)
+    for h in (h2, h4):
+        np.testing.assert_array_equal(h1.t, h.t)
+        np.testing.assert_array_equal(h1.prim, h.prim)
+        np.testing.assert_array_equal(h1.cost, h.cost)
+    assert (h1.prim >= 0).sum() > 100
+
+
+def test_stats_have_build_time_and_exact_memory():
+    s = wa.Scene(TRI_V, TRI_F)
+    for kind in ALL_KINDS:
+        a = wa.build(s, kind)
+        assert a.stats["build_seconds"] >= 0.0
+        assert a.stats["memory_bytes"] >= 36  # at least the triangle itself
+    assert wa.build(s, "brute_force").stats["memory_bytes"] == 36
+
+
+@pytest.mark.parametrize("ext", ["ply", "obj", "stl", "off", "glb"])
+def test_load_scene_formats(tmp_path, ext):
+    a = trimesh.creation.icosphere(subdivisions=1)
+    b = trimesh.creation.box()
+    b.apply_translation([3, 0, 0])
+    if ext == "glb":
+        path = tmp_path / "two.glb"
+        trimesh.Scene([a, b]).export(path)
+        expect = len(a.faces) + len(b.faces)
+    else:
+        path = tmp_path / f"one.{ext}"
+        a.export(path)
+        expect = len(a.faces)
+    s = wa.load_scene(path)
+    assert s.num_triangles == expect
+    lo, hi = s.bounds
+    assert np.all(lo >= -1.0001) and hi.max() <= (3.5001 if ext == "glb" else 1.0001)
+
+
+def test_load_scene_missing_file():
+    with pytest.raises(FileNotFoundError):
+        wa.load_scene("/nonexistent/x.ply")
+
+
+def test_scenes_dir_env(monkeypatch, tmp_path):
+    monkeypatch.setenv("WARP_ACCEL_SCENES", str(tmp_path))
+    assert wa.scenes_dir() == str(tmp_path)
+    monkeypatch.delenv("WARP_ACCEL_SCENES")
+    assert os.path.basename(wa.scenes_dir()) == "scenes"
+
+
+def test_fast_triangle_test_matches_watertight_off_edges():
+    rng = np.random.default_rng(1)
+    v = rng.random((300, 3)).astype(np.float32)
+    s = wa.Scene(v, rng.integers(0, 300, (100, 3)))
+    o = rng.random((3000, 3)).astype(np.float32)
+    d = rng.normal(size=(3000, 3)).astype(np.float32)
+    w = wa.build(s, "brute_force").trace(o, d)
+    fst = wa.build(s, "brute_force", triangle_test="fast").trace(o, d)
+    cmp = wa.compare(fst, w, s, o, d)
+    assert cmp.ours_wrong == 0 and cmp.ref_wrong == 0
+    assert (w.prim >= 0).sum() > 300
+
+
+def test_compare_detects_planted_errors():
+    """The oracle must flag a wrong result: a dropped hit, a wrong t, and a phantom hit."""
+    rng = np.random.default_rng(2)
+    v = rng.random((300, 3)).astype(np.float32)
+    s = wa.Scene(v, rng.integers(0, 300, (100, 3)))
+    o = rng.random((2000, 3)).astype(np.float32)
+    d = rng.normal(size=(2000, 3)).astype(np.float32)
+    ref = wa.build(s, "brute_force").trace(o, d)
+    bad = wa.Hits(ref.t.copy(), ref.prim.copy(), ref.u.copy(), ref.v.copy(), ref.cost.copy())
+    hit_idx = np.flatnonzero(ref.prim >= 0)
+    miss_idx = np.flatnonzero(ref.prim < 0)
+    bad.prim[hit_idx[0]] = -1
+    bad.t[hit_idx[0]] = np.inf
+    bad.t[hit_idx[1]] *= 1.5
+    bad.prim[miss_idx[0]] = 0
+    bad.t[miss_idx[0]] = 0.5
+    cmp = wa.compare(bad, ref, s, o, d)
+    assert cmp.ours_wrong == 3 and cmp.ref_wrong == 0
+    assert set(cmp.ours_wrong_rays) == {int(hit_idx[0]), int(hit_idx[1]), int(miss_idx[0])}
+    assert cmp.hit_miss == 2 and cmp.t_diff == 1

@@ -110,6 +110,28 @@ def empty_hit() -> Hit:
 
 
 @wp.func
+def plane_distance_f64(ray: Ray, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3) -> float:
+    """Ray parameter of the triangle's plane, in float64 (NaN when parallel)."""
+    ax = wp.float64(v1[0]) - wp.float64(v0[0])
+    ay = wp.float64(v1[1]) - wp.float64(v0[1])
+    az = wp.float64(v1[2]) - wp.float64(v0[2])
+    bx = wp.float64(v2[0]) - wp.float64(v0[0])
+    by = wp.float64(v2[1]) - wp.float64(v0[1])
+    bz = wp.float64(v2[2]) - wp.float64(v0[2])
+    nx = ay * bz - az * by
+    ny = az * bx - ax * bz
+    nz = ax * by - ay * bx
+    px = wp.float64(v0[0]) - wp.float64(ray.o[0])
+    py = wp.float64(v0[1]) - wp.float64(ray.o[1])
+    pz = wp.float64(v0[2]) - wp.float64(ray.o[2])
+    num = nx * px + ny * py + nz * pz
+    den = nx * wp.float64(ray.d[0]) + ny * wp.float64(ray.d[1]) + nz * wp.float64(ray.d[2])
+    if den == wp.float64(0.0):
+        return wp.nan
+    return float(num / den)
+
+
+@wp.func
 def intersect_watertight(ray: Ray, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, tmin: float, tmax: float):
     """Woop, Benthin, Wald 2013. Returns (t, u, v); t = +inf on a miss; a hit needs tmin <= t < tmax.
     Edge/vertex cases (a zero barycentric) are redone in float64, so shared edges never leak."""
@@ -144,7 +166,9 @@ def intersect_watertight(ray: Ray, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, tmin: 
     det = uu + vv + ww
     if not (det != 0.0):  # also rejects NaN
         return miss
-    tt = (uu * ray.sz * az_ + vv * ray.sz * bz_ + ww * ray.sz * cz_) / det
+    # The inside decision above is watertight; the sheared t = sum(U*z)/det is not accurate for thin
+    # triangles (barycentric error x depth range), so t comes from the plane equation in float64.
+    tt = plane_distance_f64(ray, v0, v1, v2)
     if not (tt >= tmin and tt < tmax):
         return miss
     return wp.vec3(tt, vv / det, ww / det)

@@ -43,7 +43,7 @@ def sphere():
 
 @pytest.fixture(scope="module")
 def soup():
-    return make_scene("soup", seed=1)
+    return make_scene("soup", seed=1, n=2000)
 
 
 @pytest.mark.parametrize("kind", ALL_KINDS)

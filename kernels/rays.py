@@ -48,10 +48,10 @@ def hit_frame(
 
 @wp.func
 def offset_eps(p: wp.vec3, eps: float) -> float:
-    """Scale-aware offset: eps (relative to the scene size) plus a few ulps of the coordinates,
+    """Scale-aware offset: eps (relative to the scene size) plus ~5 float32 ulps of the coordinates,
     so translated scenes (large |p|, small extent) still escape their own surface."""
     m = wp.max(wp.max(wp.abs(p[0]), wp.abs(p[1])), wp.abs(p[2]))
-    return eps + 2.0e-6 * m
+    return eps + 6.0e-7 * m
 
 
 @wp.kernel

@@ -49,7 +49,7 @@ def _seed(seed):
 
 
 def _unit_axis_perp(up):
-    """Unit vectors of the two world axes most perpendicular to ``up`` (the horizontal axes)."""
+    """Indices of the two world axes most perpendicular to ``up`` (the horizontal axes)."""
     order = np.argsort(np.abs(up))
     return order[:2]
 

@@ -1,0 +1,864 @@
+"""Irregular grid (Perard-Gayot, Kalojanov, Slusallek 2017): build kernels (top grid, octree levels,
+concatenation, SAH merging, voxel-map flattening, cell expansion) and the traversal, side by side.
+
+All cell bounds are integers on the virtual grid V = D * 2^S; `cell_plane` is the one formula that
+turns such an integer into a world coordinate, used by build, merge, expansion and traversal alike.
+Voxel-map words are int32 = (target << 2) | span (span 0: leaf, target = cell; span k: inner node
+of 8^k consecutive words at target)."""
+
+import warp as wp
+
+from .geometry import Hit, Ray, Triangles, empty_hit, make_ray, ray_box, ray_valid, test_prim, triangle_box_overlap
+
+# relative widening of triangle bbox index ranges (in units of the target cell width): the exact
+# SAT filter runs afterwards, so extra candidates only cost a test while a missing one is a hole
+RANGE_SLACK = wp.constant(1.0e-4)
+
+
+@wp.struct
+class GridInfo:
+    """The header: scene box, voxel size h and its inverse g, top dims D, shift S, virtual res V."""
+
+    bmin: wp.vec3
+    bmax: wp.vec3
+    h: wp.vec3
+    g: wp.vec3
+    dims: wp.vec3i
+    vres: wp.vec3i
+    shift: int
+
+
+@wp.struct
+class IrregularGrid:
+    tris: Triangles
+    info: GridInfo
+    voxel_map: wp.array(dtype=int)
+    cell_lo: wp.array(dtype=wp.vec4i)  # lo.xyz, first ref
+    cell_hi: wp.array(dtype=wp.vec4i)  # hi.xyz (expanded box), end ref
+    refs: wp.array(dtype=int)
+    max_steps: int
+
+
+# ---------------------------------------------------------------------------------------------
+# shared helpers
+
+
+@wp.func
+def cell_plane(info: GridInfo, axis: int, k: int) -> float:
+    """World coordinate of integer voxel plane k on an axis: the only such formula in the kind."""
+    return info.bmin[axis] + float(k) * info.h[axis]
+
+
+@wp.func
+def cell_box(info: GridInfo, lo: wp.vec3i, hi: wp.vec3i):
+    bl = wp.vec3(cell_plane(info, 0, lo[0]), cell_plane(info, 1, lo[1]), cell_plane(info, 2, lo[2]))
+    bh = wp.vec3(cell_plane(info, 0, hi[0]), cell_plane(info, 1, hi[1]), cell_plane(info, 2, hi[2]))
+    return bl, bh
+
+
+@wp.func
+def span_of(w: int) -> int:
+    return w & 3
+
+
+@wp.func
+def target_of(w: int) -> int:
+    return w >> 2
+
+
+@wp.func
+def lookup(voxel_map: wp.array(dtype=int), info: GridInfo, v: wp.vec3i) -> int:
+    """Voxel -> owning cell; works for plain (span 1) and flattened (span <= 3) maps."""
+    s = info.shift
+    w = voxel_map[(v[0] >> s) + info.dims[0] * ((v[1] >> s) + info.dims[1] * (v[2] >> s))]
+    used = span_of(w)
+    while span_of(w) != 0:
+        k = span_of(w)
+        m = (1 << k) - 1
+        sh = s - used
+        qx = (v[0] >> sh) & m
+        qy = (v[1] >> sh) & m
+        qz = (v[2] >> sh) & m
+        w = voxel_map[target_of(w) + qx + (qy << k) + (qz << (2 * k))]
+        used = used + span_of(w)
+    return target_of(w)
+
+
+@wp.func
+def tri_bounds(verts: wp.array(dtype=wp.vec3), p: int):
+    a = verts[3 * p]
+    b = verts[3 * p + 1]
+    c = verts[3 * p + 2]
+    return wp.min(wp.min(a, b), c), wp.max(wp.max(a, b), c)
+
+
+@wp.func
+def tri_overlaps_cell(verts: wp.array(dtype=wp.vec3), info: GridInfo, p: int, lo: wp.vec3i, hi: wp.vec3i) -> bool:
+    bl, bh = cell_box(info, lo, hi)
+    return triangle_box_overlap(verts[3 * p], verts[3 * p + 1], verts[3 * p + 2], bl, bh)
+
+
+@wp.func
+def half_area(info: GridInfo, lo: wp.vec3i, hi: wp.vec3i) -> float:
+    ex = float(hi[0] - lo[0]) * info.h[0]
+    ey = float(hi[1] - lo[1]) * info.h[1]
+    ez = float(hi[2] - lo[2]) * info.h[2]
+    return ex * ey + ey * ez + ez * ex
+
+
+@wp.func
+def xyz(v: wp.vec4i) -> wp.vec3i:
+    return wp.vec3i(v[0], v[1], v[2])
+
+
+@wp.func
+def index_range(x: float, lo_bound: int, hi_bound: int) -> int:
+    """floor(x) clamped to [lo_bound, hi_bound], without casting NaN/inf."""
+    f = wp.floor(x)
+    if not (f >= float(lo_bound)):
+        return lo_bound
+    if not (f <= float(hi_bound)):
+        return hi_bound
+    return int(f)
+
+
+# ---------------------------------------------------------------------------------------------
+# pass 1: triangle bounds and scene box
+
+
+@wp.kernel
+def k_scene_bounds(verts: wp.array(dtype=wp.vec3), out_lo: wp.array(dtype=float), out_hi: wp.array(dtype=float)):
+    p = wp.tid()
+    lo, hi = tri_bounds(verts, p)
+    for k in range(3):
+        wp.atomic_min(out_lo, k, lo[k])
+        wp.atomic_max(out_hi, k, hi[k])
+
+
+# ---------------------------------------------------------------------------------------------
+# pass 2: top-level references
+
+
+@wp.func
+def top_range(verts: wp.array(dtype=wp.vec3), p: int, bmin: wp.vec3, top_scale: wp.vec3, dims: wp.vec3i):
+    lo, hi = tri_bounds(verts, p)
+    a = wp.cw_mul(lo - bmin, top_scale)
+    b = wp.cw_mul(hi - bmin, top_scale)
+    rl = wp.vec3i(0, 0, 0)
+    rh = wp.vec3i(0, 0, 0)
+    for k in range(3):
+        rl[k] = index_range(a[k] - RANGE_SLACK, 0, dims[k] - 1)
+        rh[k] = index_range(b[k] + RANGE_SLACK, 0, dims[k] - 1)
+    return rl, rh
+
+
+@wp.kernel
+def k_top_count(verts: wp.array(dtype=wp.vec3), bmin: wp.vec3, top_scale: wp.vec3, dims: wp.vec3i,
+                counts: wp.array(dtype=int)):
+    p = wp.tid()
+    rl, rh = top_range(verts, p, bmin, top_scale, dims)
+    counts[p] = (rh[0] - rl[0] + 1) * (rh[1] - rl[1] + 1) * (rh[2] - rl[2] + 1)
+
+
+@wp.kernel
+def k_top_emit(verts: wp.array(dtype=wp.vec3), bmin: wp.vec3, top_scale: wp.vec3, dims: wp.vec3i,
+               offsets: wp.array(dtype=int), ref_prim: wp.array(dtype=int), ref_cell: wp.array(dtype=int),
+               cell_count: wp.array(dtype=int)):
+    # one thread per triangle: on the CPU a launch is one thread, so balancing buys nothing
+    p = wp.tid()
+    rl, rh = top_range(verts, p, bmin, top_scale, dims)
+    o = offsets[p]
+    for z in range(rl[2], rh[2] + 1):
+        for y in range(rl[1], rh[1] + 1):
+            for x in range(rl[0], rh[0] + 1):
+                c = x + dims[0] * (y + dims[1] * z)
+                ref_prim[o] = p
+                ref_cell[o] = c
+                wp.atomic_add(cell_count, c, 1)
+                o += 1
+
+
+@wp.kernel
+def k_top_depth(cell_ext: wp.vec3, second_density: float, max_shift: int, cell_count: wp.array(dtype=int),
+                depth: wp.array(dtype=int), max_depth: wp.array(dtype=int)):
+    c = wp.tid()
+    n = cell_count[c]
+    d = int(0)
+    if n > 0:
+        vol = cell_ext[0] * cell_ext[1] * cell_ext[2]
+        r = wp.pow(second_density * float(n) / vol, 1.0 / 3.0)
+        m = int(1)
+        for k in range(3):
+            s = wp.floor(cell_ext[k] * r)
+            if s > float(m):
+                if s > 1.0e9:
+                    m = 1000000000
+                else:
+                    m = int(s)
+        while (1 << d) < m and d < max_shift:
+            d += 1
+    depth[c] = d
+    wp.atomic_max(max_depth, 0, d)
+
+
+@wp.kernel
+def k_top_cells(info: GridInfo, lvl_lo: wp.array(dtype=wp.vec3i)):
+    c = wp.tid()
+    x = c % info.dims[0]
+    y = (c // info.dims[0]) % info.dims[1]
+    z = c // (info.dims[0] * info.dims[1])
+    lvl_lo[c] = wp.vec3i(x << info.shift, y << info.shift, z << info.shift)
+
+
+@wp.kernel
+def k_top_filter(verts: wp.array(dtype=wp.vec3), info: GridInfo, lvl_lo: wp.array(dtype=wp.vec3i),
+                 ref_prim: wp.array(dtype=int), ref_cell: wp.array(dtype=int)):
+    i = wp.tid()
+    c = ref_cell[i]
+    lo = lvl_lo[c]
+    s = 1 << info.shift
+    if not tri_overlaps_cell(verts, info, ref_prim[i], lo, lo + wp.vec3i(s, s, s)):
+        ref_cell[i] = -1  # dead: flows through the level loop and is dropped there
+
+
+# ---------------------------------------------------------------------------------------------
+# pass 3: octree levels
+
+
+@wp.kernel
+def k_mark_split(info: GridInfo, ref_cell: wp.array(dtype=int), lvl_lo: wp.array(dtype=wp.vec3i),
+                 remaining: wp.array(dtype=int), split: wp.array(dtype=int)):
+    i = wp.tid()
+    c = ref_cell[i]
+    if c < 0:
+        return
+    lo = lvl_lo[c]
+    s = info.shift
+    top = (lo[0] >> s) + info.dims[0] * ((lo[1] >> s) + info.dims[1] * (lo[2] >> s))
+    if remaining[top] > 0:
+        split[c] = 1  # concurrent writers store the same value
+
+
+@wp.kernel
+def k_dec_remaining(remaining: wp.array(dtype=int)):
+    c = wp.tid()
+    remaining[c] = wp.max(remaining[c] - 1, 0)
+
+
+@wp.kernel
+def k_classify(verts: wp.array(dtype=wp.vec3), info: GridInfo, ref_prim: wp.array(dtype=int),
+               ref_cell: wp.array(dtype=int), lvl_lo: wp.array(dtype=wp.vec3i), half: int,
+               split: wp.array(dtype=int), kept: wp.array(dtype=int), mask: wp.array(dtype=int),
+               nchild: wp.array(dtype=int)):
+    """Kept flag (live ref of a leaf) or the mask of children the triangle really overlaps."""
+    i = wp.tid()
+    c = ref_cell[i]
+    kept[i] = 0
+    mask[i] = 0
+    nchild[i] = 0
+    if c < 0:
+        return
+    if split[c] == 0:
+        kept[i] = 1
+        return
+    p = ref_prim[i]
+    lo = lvl_lo[c]
+    tl, th = tri_bounds(verts, p)
+    # half-space pruning against the mid-planes, with the SAT's slack so it never prunes more
+    lower = wp.vec3i(1, 1, 1)
+    upper = wp.vec3i(1, 1, 1)
+    for k in range(3):
+        mid = cell_plane(info, k, lo[k] + half)
+        eps = (wp.abs(mid) + float(2 * half) * info.h[k]) * 1.0e-5
+        if th[k] < mid - eps:
+            upper[k] = 0
+        if tl[k] > mid + eps:
+            lower[k] = 0
+    m = int(0)
+    n = int(0)
+    for j in range(8):
+        bx = j & 1
+        by = (j >> 1) & 1
+        bz = (j >> 2) & 1
+        ok = True
+        if (bx == 1 and upper[0] == 0) or (bx == 0 and lower[0] == 0):
+            ok = False
+        if (by == 1 and upper[1] == 0) or (by == 0 and lower[1] == 0):
+            ok = False
+        if (bz == 1 and upper[2] == 0) or (bz == 0 and lower[2] == 0):
+            ok = False
+        if ok:
+            clo = lo + wp.vec3i(bx * half, by * half, bz * half)
+            if tri_overlaps_cell(verts, info, p, clo, clo + wp.vec3i(half, half, half)):
+                m = m | (1 << j)
+                n += 1
+    mask[i] = m
+    nchild[i] = n
+
+
+@wp.kernel
+def k_emit_level(ref_prim: wp.array(dtype=int), ref_cell: wp.array(dtype=int), kept: wp.array(dtype=int),
+                 kept_off: wp.array(dtype=int), mask: wp.array(dtype=int), child_off: wp.array(dtype=int),
+                 split_off: wp.array(dtype=int), level_offset: int, out_prim: wp.array(dtype=int),
+                 out_cell: wp.array(dtype=int), new_prim: wp.array(dtype=int), new_cell: wp.array(dtype=int)):
+    """Stable on both sides: kept refs keep their order; children refs follow their parents' order,
+    so refs stay ascending by primitive within every cell."""
+    i = wp.tid()
+    c = ref_cell[i]
+    p = ref_prim[i]
+    if kept[i] != 0:
+        o = kept_off[i]
+        out_prim[o] = p
+        out_cell[o] = level_offset + c
+        return
+    m = mask[i]
+    if m == 0:
+        return
+    o = child_off[i]
+    base = 8 * split_off[c]
+    for j in range(8):
+        if (m >> j) & 1 != 0:
+            new_prim[o] = p
+            new_cell[o] = base + j
+            o += 1
+
+
+@wp.kernel
+def k_make_children(lvl_lo: wp.array(dtype=wp.vec3i), split: wp.array(dtype=int), split_off: wp.array(dtype=int),
+                    half: int, next_lo: wp.array(dtype=wp.vec3i)):
+    c = wp.tid()
+    if split[c] == 0:
+        return
+    lo = lvl_lo[c]
+    base = 8 * split_off[c]
+    for j in range(8):
+        next_lo[base + j] = lo + wp.vec3i((j & 1) * half, ((j >> 1) & 1) * half, ((j >> 2) & 1) * half)
+
+
+# ---------------------------------------------------------------------------------------------
+# pass 4: concatenation into the initial grid
+
+
+@wp.kernel
+def k_level_to_global(lvl_lo: wp.array(dtype=wp.vec3i), split: wp.array(dtype=int), split_off: wp.array(dtype=int),
+                      level_offset: int, next_offset: int, side: int, g_lo: wp.array(dtype=wp.vec3i),
+                      g_side: wp.array(dtype=int), g_leaf: wp.array(dtype=int), g_child: wp.array(dtype=int)):
+    c = wp.tid()
+    i = level_offset + c
+    g_lo[i] = lvl_lo[c]
+    g_side[i] = side
+    if split[c] != 0:
+        g_leaf[i] = 0
+        g_child[i] = next_offset + 8 * split_off[c]
+    else:
+        g_leaf[i] = 1
+        g_child[i] = -1
+
+
+@wp.kernel
+def k_build_map_cells(g_lo: wp.array(dtype=wp.vec3i), g_side: wp.array(dtype=int), g_leaf: wp.array(dtype=int),
+                      g_child: wp.array(dtype=int), cid: wp.array(dtype=int), voxel_map: wp.array(dtype=int),
+                      cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.vec4i)):
+    i = wp.tid()
+    if g_leaf[i] != 0:
+        c = cid[i]
+        voxel_map[i] = c << 2
+        lo = g_lo[i]
+        s = g_side[i]
+        cell_lo[c] = wp.vec4i(lo[0], lo[1], lo[2], 0)
+        cell_hi[c] = wp.vec4i(lo[0] + s, lo[1] + s, lo[2] + s, 0)
+    else:
+        voxel_map[i] = (g_child[i] << 2) | 1
+
+
+@wp.kernel
+def k_ref_keys(kept_cell: wp.array(dtype=int), cid: wp.array(dtype=int), keys: wp.array(dtype=int)):
+    i = wp.tid()
+    keys[i] = cid[kept_cell[i]]
+
+
+@wp.kernel
+def k_ref_ranges(keys: wp.array(dtype=int), n: int, cell_lo: wp.array(dtype=wp.vec4i),
+                 cell_hi: wp.array(dtype=wp.vec4i)):
+    i = wp.tid()
+    c = keys[i]
+    if i == 0 or keys[i - 1] != c:
+        v = cell_lo[c]
+        v[3] = i
+        cell_lo[c] = v
+    if i == n - 1 or keys[i + 1] != c:
+        v = cell_hi[c]
+        v[3] = i + 1
+        cell_hi[c] = v
+
+
+@wp.kernel
+def k_check_ascending(cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.vec4i), refs: wp.array(dtype=int),
+                      bad: wp.array(dtype=int)):
+    c = wp.tid()
+    a = cell_lo[c][3]
+    b = cell_hi[c][3]
+    for i in range(a + 1, b):
+        if refs[i - 1] >= refs[i]:
+            wp.atomic_add(bad, 0, 1)
+
+
+# ---------------------------------------------------------------------------------------------
+# pass 5: SAH merging
+
+
+@wp.func
+def union_count(refs: wp.array(dtype=int), a0: int, a1: int, b0: int, b1: int) -> int:
+    i = a0
+    j = b0
+    n = int(0)
+    while i < a1 and j < b1:
+        x = refs[i]
+        y = refs[j]
+        if x <= y:
+            i += 1
+        if y <= x:
+            j += 1
+        n += 1
+    return n + (a1 - i) + (b1 - j)
+
+
+@wp.kernel
+def k_merge_propose(info: GridInfo, voxel_map: wp.array(dtype=int), cell_lo: wp.array(dtype=wp.vec4i),
+                    cell_hi: wp.array(dtype=wp.vec4i), refs: wp.array(dtype=int), axis: int, sched: int,
+                    nxt: wp.array(dtype=int), prv: wp.array(dtype=int), ucount: wp.array(dtype=int)):
+    c = wp.tid()
+    nxt[c] = -1
+    l4 = cell_lo[c]
+    h4 = cell_hi[c]
+    lo = xyz(l4)
+    hi = xyz(h4)
+    n1 = h4[3] - l4[3]
+    ucount[c] = n1
+    if hi[axis] >= info.vres[axis]:
+        return
+    s = info.shift
+    # schedule: keep early merges across top-cell boundaries power-of-two aligned
+    if (lo[axis] & ((1 << s) - 1)) == 0 and ((lo[axis] >> s) & sched) != 0:
+        return
+    q = wp.vec3i(lo[0], lo[1], lo[2])
+    q[axis] = hi[axis]
+    m = lookup(voxel_map, info, q)
+    ml4 = cell_lo[m]
+    mh4 = cell_hi[m]
+    mlo = xyz(ml4)
+    mhi = xyz(mh4)
+    if mlo[axis] != hi[axis]:
+        return
+    for k in range(3):
+        if k != axis:
+            if mlo[k] != lo[k] or mhi[k] != hi[k]:
+                return
+    n2 = mh4[3] - ml4[3]
+    a1 = half_area(info, lo, hi)
+    a2 = half_area(info, mlo, mhi)
+    uhi = wp.vec3i(mhi[0], mhi[1], mhi[2])
+    for k in range(3):
+        if k != axis:
+            uhi[k] = hi[k]
+    a12 = half_area(info, lo, uhi)
+    before = a1 * float(n1 + 1) + a2 * float(n2 + 1)
+    if a12 * float(wp.max(n1, n2) + 1) > before:
+        return
+    u = union_count(refs, l4[3], h4[3], ml4[3], mh4[3])
+    if a12 * float(u + 1) <= before:
+        nxt[c] = m
+        prv[m] = c  # unique writer: the aligned successor of a cell is unique
+        ucount[c] = u
+
+
+@wp.kernel
+def k_merge_match(nxt: wp.array(dtype=int), prv: wp.array(dtype=int), partner: wp.array(dtype=int),
+                  absorbed: wp.array(dtype=int)):
+    """Chain heads walk their chain and pair positions (0,1), (2,3), ...: disjoint pairs."""
+    c = wp.tid()
+    if prv[c] >= 0 or nxt[c] < 0:
+        return
+    cur = c
+    while cur >= 0:
+        nx = nxt[cur]
+        if nx < 0:
+            break
+        partner[cur] = nx
+        absorbed[nx] = 1
+        cur = nxt[nx]
+
+
+@wp.kernel
+def k_merge_sizes(cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.vec4i), partner: wp.array(dtype=int),
+                  absorbed: wp.array(dtype=int), ucount: wp.array(dtype=int), keep: wp.array(dtype=int),
+                  newcount: wp.array(dtype=int)):
+    c = wp.tid()
+    if absorbed[c] != 0:
+        keep[c] = 0
+        newcount[c] = 0
+    else:
+        keep[c] = 1
+        if partner[c] >= 0:
+            newcount[c] = ucount[c]
+        else:
+            newcount[c] = cell_hi[c][3] - cell_lo[c][3]
+
+
+@wp.kernel
+def k_merge_emit(cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.vec4i), refs: wp.array(dtype=int),
+                 partner: wp.array(dtype=int), absorbed: wp.array(dtype=int), new_index: wp.array(dtype=int),
+                 ref_off: wp.array(dtype=int), out_lo: wp.array(dtype=wp.vec4i), out_hi: wp.array(dtype=wp.vec4i),
+                 out_refs: wp.array(dtype=int), new_id: wp.array(dtype=int)):
+    c = wp.tid()
+    if absorbed[c] != 0:
+        return
+    nid = new_index[c]
+    new_id[c] = nid
+    o = ref_off[c]
+    l4 = cell_lo[c]
+    h4 = cell_hi[c]
+    p = partner[c]
+    if p < 0:
+        for i in range(l4[3], h4[3]):
+            out_refs[o + i - l4[3]] = refs[i]
+        out_lo[nid] = wp.vec4i(l4[0], l4[1], l4[2], o)
+        out_hi[nid] = wp.vec4i(h4[0], h4[1], h4[2], o + h4[3] - l4[3])
+        return
+    new_id[p] = nid
+    ml4 = cell_lo[p]
+    mh4 = cell_hi[p]
+    # sorted union without duplicates
+    i = l4[3]
+    j = ml4[3]
+    a1 = h4[3]
+    b1 = mh4[3]
+    k = o
+    while i < a1 or j < b1:
+        x = int(2147483647)
+        y = int(2147483647)
+        if i < a1:
+            x = refs[i]
+        if j < b1:
+            y = refs[j]
+        if x <= y:
+            out_refs[k] = x
+            i += 1
+            if x == y:
+                j += 1
+        else:
+            out_refs[k] = y
+            j += 1
+        k += 1
+    out_lo[nid] = wp.vec4i(wp.min(l4[0], ml4[0]), wp.min(l4[1], ml4[1]), wp.min(l4[2], ml4[2]), o)
+    out_hi[nid] = wp.vec4i(wp.max(h4[0], mh4[0]), wp.max(h4[1], mh4[1]), wp.max(h4[2], mh4[2]), k)
+
+
+@wp.kernel
+def k_map_remap(voxel_map: wp.array(dtype=int), new_id: wp.array(dtype=int)):
+    i = wp.tid()
+    w = voxel_map[i]
+    if span_of(w) == 0:
+        voxel_map[i] = new_id[target_of(w)] << 2
+
+
+# ---------------------------------------------------------------------------------------------
+# pass 6: flattening the voxel map
+
+
+@wp.kernel
+def k_collapse(voxel_map: wp.array(dtype=int), depth: wp.array(dtype=int), start: int):
+    """Bottom-up, one level per launch: 8 equal leaf children collapse into a leaf; depth of the rest."""
+    i = start + wp.tid()
+    w = voxel_map[i]
+    if span_of(w) == 0:
+        depth[i] = 0
+        return
+    t = target_of(w)
+    c0 = voxel_map[t]
+    same = span_of(c0) == 0
+    d = int(0)
+    for j in range(8):
+        cj = voxel_map[t + j]
+        if cj != c0:
+            same = False
+        d = wp.max(d, depth[t + j])
+    if same:
+        voxel_map[i] = c0
+        depth[i] = 0
+    else:
+        depth[i] = d + 1
+
+
+@wp.kernel
+def k_node_sizes(voxel_map: wp.array(dtype=int), depth: wp.array(dtype=int), start: int, sizes: wp.array(dtype=int)):
+    c = wp.tid()
+    i = start + c
+    if span_of(voxel_map[i]) == 0:
+        sizes[c] = 0
+    else:
+        d = wp.min(depth[i], 3)
+        sizes[c] = 1 << (3 * d)
+
+
+@wp.kernel
+def k_node_offsets(voxel_map: wp.array(dtype=int), start: int, base: int, scanned: wp.array(dtype=int),
+                   node_off: wp.array(dtype=int)):
+    c = wp.tid()
+    i = start + c
+    if span_of(voxel_map[i]) != 0:
+        node_off[i] = base + scanned[c]
+
+
+@wp.func
+def flat_word(voxel_map: wp.array(dtype=int), depth: wp.array(dtype=int), node_off: wp.array(dtype=int), i: int) -> int:
+    w = voxel_map[i]
+    if span_of(w) == 0:
+        return w
+    return (node_off[i] << 2) | wp.min(depth[i], 3)
+
+
+@wp.kernel
+def k_flat_top(voxel_map: wp.array(dtype=int), depth: wp.array(dtype=int), node_off: wp.array(dtype=int),
+               out_map: wp.array(dtype=int)):
+    i = wp.tid()
+    out_map[i] = flat_word(voxel_map, depth, node_off, i)
+
+
+@wp.kernel
+def k_flat_fill(voxel_map: wp.array(dtype=int), depth: wp.array(dtype=int), node_off: wp.array(dtype=int),
+                start: int, out_map: wp.array(dtype=int)):
+    c, slot = wp.tid()
+    i = start + c
+    if span_of(voxel_map[i]) == 0:
+        return
+    d = wp.min(depth[i], 3)
+    if slot >= (1 << (3 * d)):
+        return
+    cur = i
+    x = int(0)
+    y = int(0)
+    z = int(0)
+    for s in range(d):
+        digit = (slot >> (3 * (d - 1 - s))) & 7
+        x = (x << 1) | (digit & 1)
+        y = (y << 1) | ((digit >> 1) & 1)
+        z = (z << 1) | (digit >> 2)
+        w = voxel_map[cur]
+        if span_of(w) != 0:  # shallower branches replicate their leaf into every slot they cover
+            cur = target_of(w) + digit
+    out_map[node_off[i] + x + ((y + (z << d)) << d)] = flat_word(voxel_map, depth, node_off, cur)
+
+
+# ---------------------------------------------------------------------------------------------
+# pass 7: cell expansion
+
+
+@wp.func
+def is_subset(refs: wp.array(dtype=int), a0: int, a1: int, b0: int, b1: int) -> bool:
+    """refs[a0:a1] subset of refs[b0:b1] (both strictly ascending)."""
+    if a1 - a0 > b1 - b0:
+        return False
+    j = b0
+    for i in range(a0, a1):
+        x = refs[i]
+        while j < b1 and refs[j] < x:
+            j += 1
+        if j >= b1 or refs[j] != x:
+            return False
+        j += 1
+    return True
+
+
+@wp.func
+def expand_dir(info: GridInfo, voxel_map: wp.array(dtype=int), cell_lo: wp.array(dtype=wp.vec4i),
+               cell_hi: wp.array(dtype=wp.vec4i), refs: wp.array(dtype=int), tri_lo: wp.array(dtype=wp.vec3),
+               tri_hi: wp.array(dtype=wp.vec3), lo: wp.vec3i, hi: wp.vec3i, r0: int, r1: int, axis: int,
+               positive: int, subset_only: int):
+    """Returns (d, dmax): how far the face on side `positive` of axis may move, and the layer limit."""
+    b = (axis + 1) % 3
+    e = (axis + 2) % 3
+    q = wp.vec3i(0, 0, 0)
+    if positive != 0:
+        q[axis] = hi[axis]
+    else:
+        q[axis] = lo[axis] - 1
+    dmax = int(1 << 30)
+    dlim = int(1 << 30)
+    # cross-section of the cell in world space (for the precise variant's bbox test)
+    bl, bh = cell_box(info, lo, hi)
+    j = lo[e]
+    while j < hi[e] and dlim > 0:
+        rowstep = int(1 << 30)
+        i = lo[b]
+        while i < hi[b] and dlim > 0:
+            q[b] = i
+            q[e] = j
+            m = lookup(voxel_map, info, q)
+            ml4 = cell_lo[m]
+            mh4 = cell_hi[m]
+            if positive != 0:
+                dmax = wp.min(dmax, mh4[axis] - hi[axis])
+            else:
+                dmax = wp.min(dmax, lo[axis] - ml4[axis])
+            rowstep = wp.min(rowstep, mh4[e] - j)
+            if subset_only != 0:
+                if not is_subset(refs, ml4[3], mh4[3], r0, r1):
+                    dlim = 0
+            else:
+                # cap by the bbox of every neighbour primitive missing from this cell
+                k = r0
+                for t in range(ml4[3], mh4[3]):
+                    p = refs[t]
+                    while k < r1 and refs[k] < p:
+                        k += 1
+                    if k < r1 and refs[k] == p:
+                        continue
+                    pl = tri_lo[p]
+                    ph = tri_hi[p]
+                    if pl[b] > bh[b] or ph[b] < bl[b] or pl[e] > bh[e] or ph[e] < bl[e]:
+                        continue
+                    if positive != 0:
+                        pp = index_range((pl[axis] - info.bmin[axis]) * info.g[axis], 0, info.vres[axis])
+                        if cell_plane(info, axis, pp) >= pl[axis]:
+                            pp -= 1
+                        dlim = wp.min(dlim, wp.max(pp - hi[axis], 0))
+                    else:
+                        pp = index_range((ph[axis] - info.bmin[axis]) * info.g[axis], -1, info.vres[axis]) + 1
+                        if cell_plane(info, axis, pp) <= ph[axis]:
+                            pp += 1
+                        dlim = wp.min(dlim, wp.max(lo[axis] - pp, 0))
+            i = mh4[b]
+        j += rowstep
+    return wp.min(dmax, dlim), dmax
+
+
+@wp.kernel
+def k_expand_axis(info: GridInfo, voxel_map: wp.array(dtype=int), cell_lo: wp.array(dtype=wp.vec4i),
+                  cell_hi: wp.array(dtype=wp.vec4i), refs: wp.array(dtype=int), tri_lo: wp.array(dtype=wp.vec3),
+                  tri_hi: wp.array(dtype=wp.vec3), axis: int, subset_only: int, retry: wp.array(dtype=int),
+                  out_lo: wp.array(dtype=wp.vec4i), out_hi: wp.array(dtype=wp.vec4i)):
+    c = wp.tid()
+    l4 = cell_lo[c]
+    h4 = cell_hi[c]
+    # copy through (double buffering): a skipped cell keeps its current box
+    out_lo[c] = l4
+    out_hi[c] = h4
+    bit = 1 << axis
+    if (retry[c] & bit) == 0:
+        return
+    lo = xyz(l4)
+    hi = xyz(h4)
+    again = False
+    if hi[axis] < info.vres[axis]:
+        d, dmax = expand_dir(info, voxel_map, cell_lo, cell_hi, refs, tri_lo, tri_hi, lo, hi, l4[3], h4[3], axis, 1,
+                             subset_only)
+        h4[axis] = hi[axis] + d
+        if d == dmax:
+            again = True
+    if lo[axis] > 0:
+        d, dmax = expand_dir(info, voxel_map, cell_lo, cell_hi, refs, tri_lo, tri_hi, lo, hi, l4[3], h4[3], axis, 0,
+                             subset_only)
+        l4[axis] = lo[axis] - d
+        if d == dmax:
+            again = True
+    out_lo[c] = l4
+    out_hi[c] = h4
+    if not again:
+        retry[c] = retry[c] & (7 - bit)
+
+
+@wp.kernel
+def k_tri_boxes(verts: wp.array(dtype=wp.vec3), tri_lo: wp.array(dtype=wp.vec3), tri_hi: wp.array(dtype=wp.vec3)):
+    p = wp.tid()
+    lo, hi = tri_bounds(verts, p)
+    tri_lo[p] = lo
+    tri_hi[p] = hi
+
+
+@wp.kernel
+def k_lookup_voxels(info: GridInfo, voxel_map: wp.array(dtype=int), voxels: wp.array(dtype=wp.vec3i),
+                    out: wp.array(dtype=int)):
+    """Test helper: the owning cell of each voxel."""
+    i = wp.tid()
+    out[i] = lookup(voxel_map, info, voxels[i])
+
+
+# ---------------------------------------------------------------------------------------------
+# traversal
+
+
+@wp.func
+def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
+    best = empty_hit()
+    if not ray_valid(ray) or not (tmin <= tmax):
+        return best
+    info = grid.info
+    span = ray_box(ray, info.bmin, info.bmax, tmin, tmax)
+    if span[0] > span[1]:
+        return best
+    # start voxel (clamped); all sides come from the sign of inv_d, so -0.0 behaves like +0.0
+    p = ray.o + span[0] * ray.d
+    v = wp.vec3i(0, 0, 0)
+    pos = wp.vec3i(0, 0, 0)
+    for k in range(3):
+        v[k] = index_range((p[k] - info.bmin[k]) * info.g[k], 0, info.vres[k] - 1)
+        if ray.inv_d[k] > 0.0:
+            pos[k] = 1
+    best.t = tmax
+    steps = int(0)
+    while steps < grid.max_steps:
+        steps += 1
+        c = lookup(grid.voxel_map, info, v)
+        l4 = grid.cell_lo[c]
+        h4 = grid.cell_hi[c]
+        # exit through the (expanded) box, on integer planes
+        tp = wp.vec3(0.0, 0.0, 0.0)
+        for k in range(3):
+            far = l4[k]
+            if pos[k] != 0:
+                far = h4[k]
+            tp[k] = (cell_plane(info, k, far) - ray.o[k]) * ray.inv_d[k]
+        tx = wp.min(wp.min(tp[0], tp[1]), tp[2])
+        for i in range(l4[3], h4[3]):
+            best = test_prim(grid.tris, ray, grid.refs[i], tmin, best)
+            if any_hit != 0 and best.prim >= 0:
+                best.cost += steps
+                return best
+        # deferred acceptance: a hit beyond the exit only shortens the interval
+        if best.t <= tx:
+            break
+        fp = ray.o + tx * ray.d
+        out = False
+        for k in range(3):
+            cand = int(0)
+            if tp[k] == tx:
+                # every tied axis steps at once (edge and corner exits)
+                if pos[k] != 0:
+                    cand = h4[k]
+                else:
+                    cand = l4[k] - 1
+            else:
+                cand = index_range((fp[k] - info.bmin[k]) * info.g[k], l4[k], h4[k] - 1)
+            if pos[k] != 0:
+                v[k] = wp.max(v[k], cand)  # never step back
+            else:
+                v[k] = wp.min(v[k], cand)
+            if v[k] < 0 or v[k] >= info.vres[k]:
+                out = True
+        if out:
+            break
+    best.cost += steps
+    if best.prim < 0:
+        best.t = wp.inf
+    return best
+
+
+@wp.func
+def irregular_grid_closest_hit(grid: IrregularGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    return irregular_grid_query(grid, make_ray(o, d), tmin, tmax, 0)
+
+
+@wp.func
+def irregular_grid_any_hit(grid: IrregularGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    return irregular_grid_query(grid, make_ray(o, d), tmin, tmax, 1)

@@ -226,18 +226,27 @@ def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_h
     cost = int(0)
     use_mb = g.mailbox
     mb = mailbox_vec(-1)
-    done = bool(False)
-    for _step in range(g.max_steps):
-        r = g.ranges[c]
+    ranges = g.ranges
+    refs = g.refs
+    tris = g.tris
+    steps = int(0)
+    max_steps = g.max_steps
+    while steps < max_steps:
+        steps += 1
+        r = ranges[c]
         cost += 1
-        for j in range(r[0], r[1]):
-            prim = g.refs[j]
+        j = r[0]
+        e = r[1]
+        hit_any = bool(False)
+        while j < e:
+            prim = refs[j]
+            j += 1
             if use_mb != 0:
                 slot = prim & MAILBOX_MASK
                 if mb[slot] == prim:
-                    continue  # tested on a wider interval already: same answer
+                    continue
                 mb[slot] = prim
-            q = intersect_triangle(g.tris, ray, prim, tmin, best_t)
+            q = intersect_triangle(tris, ray, prim, tmin, best_t)
             cost += 1
             if q[0] < best_t:
                 best_t = q[0]
@@ -245,11 +254,10 @@ def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_h
                 best_v = q[2]
                 best_p = prim
                 if any_hit != 0:
-                    done = True
+                    hit_any = True
                     break
-        if done:
+        if hit_any:
             break
-        # exit of this cell, and step along the axis that reaches its next plane first
         if tnx <= tny and tnx <= tnz:
             if best_t <= tnx:
                 break

@@ -8,7 +8,7 @@ import trimesh
 import warp as wp
 
 import warp_accel as wa
-from conftest import ALL_KINDS, STRUCTURE_KINDS
+from conftest import ALL_KINDS, STRUCTURE_KINDS, cuda_available
 
 TRI_V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
 TRI_F = np.array([[0, 1, 2]], np.int32)
@@ -176,3 +176,22 @@ def test_compare_detects_planted_errors():
     assert cmp.ours_wrong == 3 and cmp.ref_wrong == 0
     assert set(cmp.ours_wrong_rays) == {int(hit_idx[0]), int(hit_idx[1]), int(miss_idx[0])}
     assert cmp.hit_miss == 2 and cmp.t_diff == 1
+
+
+@pytest.mark.skipif(not cuda_available(), reason="needs a CUDA device (none on this machine)")
+@pytest.mark.parametrize("kind", ALL_KINDS)
+def test_cuda_matches_cpu(kind):
+    """The same kernels on CUDA: identical structure decisions, results within the comparison tolerance."""
+    rng = np.random.default_rng(3)
+    v = rng.random((900, 3)).astype(np.float32)
+    s = wa.Scene(v, rng.integers(0, 900, (300, 3)))
+    o = rng.random((4000, 3)).astype(np.float32)
+    d = rng.normal(size=(4000, 3)).astype(np.float32)
+    cpu = wa.build(s, kind, device="cpu").trace(o, d)
+    gpu_accel = wa.build(s, kind, device="cuda:0")
+    gpu = gpu_accel.trace(o, d)
+    cmp = wa.compare(gpu, cpu, s, o, d)
+    assert cmp.ours_wrong == 0 and cmp.ref_wrong == 0 and cmp.hit_miss == 0
+    gpu_any = gpu_accel.trace(o, d, any_hit=True)
+    cpu_any = wa.build(s, kind, device="cpu").trace(o, d, any_hit=True)
+    np.testing.assert_array_equal(gpu_any.prim != -1, cpu_any.prim != -1)

@@ -1,0 +1,809 @@
+"""BVH: level-by-level build kernels (median / binned SAH / sweep SAH), the depth-first reorder
+with skip (escape) indices, and three traversals (stackless skip-pointer, ordered with a small
+stack, closest-first with a small heap) behind one query interface.
+
+Build layout (breadth-first, while building): node n covers slots [start, start + count) of the
+primitive list(s); its children are allocated adjacently (left = child, right = child + 1), so a
+level's nodes are contiguous and sorted by start. Final layout (depth-first): node i's left child
+is i + 1, its right child is ``first``, and ``skip`` = i + subtree size (the next node when the
+subtree is done or missed)."""
+
+import warp as wp
+
+from .geometry import INF, Hit, Ray, Triangles, empty_hit, make_ray, ray_box, ray_valid, test_prim
+
+# Fixed local storage of the traversals. The builder bounds the depth by max_depth <= STACK_SIZE,
+# and the ordered traversal pushes at most one entry per level, so the stack never overflows.
+STACK_SIZE = wp.constant(64)
+# The heap may fill on wide rays; a full heap falls back to a stackless walk of the subtree.
+HEAP_SIZE = wp.constant(32)
+MAX_BINS = wp.constant(32)
+
+# split rules (per node, decided by split_nodes)
+RULE_LEAF = wp.constant(0)
+RULE_BIN = wp.constant(1)  # left = centroid bin <= split_bin on axis
+RULE_INDEX = wp.constant(2)  # left = the first nleft slots of the axis' list (sweep, median, fallback)
+
+# traversal ids (handle.closest_mode / handle.any_mode)
+TRAV_STACKLESS = wp.constant(0)
+TRAV_ORDERED = wp.constant(1)
+TRAV_HEAP = wp.constant(2)
+
+StackI = wp.types.vector(length=64, dtype=wp.int32)
+StackF = wp.types.vector(length=64, dtype=wp.float32)
+HeapI = wp.types.vector(length=32, dtype=wp.int32)
+HeapF = wp.types.vector(length=32, dtype=wp.float32)
+BinI = wp.types.vector(length=32, dtype=wp.int32)
+BinF = wp.types.vector(length=32, dtype=wp.float32)
+BinB = wp.types.matrix(shape=(32, 3), dtype=wp.float32)
+
+
+@wp.struct
+class BvhNode:
+    lo: wp.vec3
+    hi: wp.vec3
+    skip: int  # depth-first index after this subtree
+    first: int  # interior: right child; leaf: first primitive slot
+    count: int  # 0: interior; > 0: leaf with count primitives
+
+
+@wp.struct
+class BvhHandle:
+    tris: Triangles  # reordered: leaf slot j holds triangle prim_idx[j]
+    nodes: wp.array(dtype=BvhNode)
+    prim_idx: wp.array(dtype=int)
+    num_nodes: int
+    closest_mode: int
+    any_mode: int
+
+
+# ---------------------------------------------------------------- build helpers
+
+
+@wp.func
+def half_area(lo: wp.vec3, hi: wp.vec3) -> float:
+    d = hi - lo
+    return d[0] * d[1] + d[1] * d[2] + d[2] * d[0]
+
+
+@wp.func
+def bin_of(x: float, clo: float, scale: float, nbins: int) -> int:
+    # scale is finite (extent > 1e-30), so (x - clo) * scale is finite and >= 0
+    return wp.min(int((x - clo) * scale), nbins - 1)
+
+
+@wp.func
+def bin_scale(clo: float, chi: float, nbins: int) -> float:
+    ext = chi - clo
+    if ext > 1.0e-30:
+        return float(nbins) / ext
+    return 0.0
+
+
+@wp.func
+def depth_need(c: int, max_leaf: int) -> int:
+    """Balanced halvings until every part fits a leaf: ceil(log2(ceil(c / max_leaf)))."""
+    m = (c + max_leaf - 1) // max_leaf
+    k = int(0)
+    while (1 << k) < m:
+        k += 1
+    return k
+
+
+@wp.kernel
+def prim_bounds(verts: wp.array(dtype=wp.vec3), tri_lo: wp.array(dtype=wp.vec3), tri_hi: wp.array(dtype=wp.vec3),
+                cent: wp.array(dtype=wp.vec3), node_lo: wp.array(dtype=wp.vec3), node_hi: wp.array(dtype=wp.vec3),
+                node_clo: wp.array(dtype=wp.vec3), node_chi: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    a = verts[3 * i]
+    b = verts[3 * i + 1]
+    c = verts[3 * i + 2]
+    lo = wp.min(wp.min(a, b), c)
+    hi = wp.max(wp.max(a, b), c)
+    # box centre, not vertex mean: bit-identical in every kernel that recomputes a bin
+    ce = (lo + hi) * 0.5
+    tri_lo[i] = lo
+    tri_hi[i] = hi
+    cent[i] = ce
+    wp.atomic_min(node_lo, 0, lo)
+    wp.atomic_max(node_hi, 0, hi)
+    wp.atomic_min(node_clo, 0, ce)
+    wp.atomic_max(node_chi, 0, ce)
+
+
+@wp.kernel
+def centroid_keys(cent: wp.array(dtype=wp.vec3), axis: int, keys: wp.array(dtype=float), vals: wp.array(dtype=int)):
+    i = wp.tid()
+    keys[i] = cent[i][axis]
+    vals[i] = i
+
+
+@wp.kernel
+def iota(out: wp.array(dtype=int)):
+    i = wp.tid()
+    out[i] = i
+
+
+@wp.kernel
+def copy_int(src: wp.array(dtype=int), dst: wp.array(dtype=int), offset: int):
+    i = wp.tid()
+    dst[offset + i] = src[i]
+
+
+@wp.kernel
+def eval_binned(lb: int, nbins: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
+                n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), lists: wp.array(dtype=int),
+                tri_lo: wp.array(dtype=wp.vec3), tri_hi: wp.array(dtype=wp.vec3), cent: wp.array(dtype=wp.vec3),
+                ax_cost: wp.array(dtype=float), ax_nleft: wp.array(dtype=int), ax_bin: wp.array(dtype=int)):
+    """Thread (node, axis): bins the node's centroids, then sweeps the nbins - 1 planes.
+    Cost = nL * areaL + nR * areaR (divided by the node's area and weighted in split_nodes)."""
+    k, axis = wp.tid()
+    n = lb + k
+    out = k * 3 + axis
+    ax_cost[out] = INF
+    ax_nleft[out] = 0
+    ax_bin[out] = -1
+    c = n_count[n]
+    if c <= 1:
+        return
+    clo = n_clo[n][axis]
+    scale = bin_scale(clo, n_chi[n][axis], nbins)
+    if scale == 0.0:
+        return  # all centroids on one plane: no bin split on this axis
+    cnt = BinI()
+    blo = BinB()
+    bhi = BinB()
+    for b in range(nbins):
+        blo[b] = wp.vec3(INF, INF, INF)
+        bhi[b] = wp.vec3(-INF, -INF, -INF)
+    s = n_start[n]
+    for p in range(s, s + c):
+        prim = lists[p]
+        b = bin_of(cent[prim][axis], clo, scale, nbins)
+        cnt[b] = cnt[b] + 1
+        blo[b] = wp.min(blo[b], tri_lo[prim])
+        bhi[b] = wp.max(bhi[b], tri_hi[prim])
+    # left sweep: area and count of bins [0, b]
+    lar = BinF()
+    lcn = BinI()
+    alo = wp.vec3(INF, INF, INF)
+    ahi = wp.vec3(-INF, -INF, -INF)
+    acc = int(0)
+    for b in range(nbins - 1):
+        acc += cnt[b]
+        alo = wp.min(alo, blo[b])
+        ahi = wp.max(ahi, bhi[b])
+        lcn[b] = acc
+        if acc > 0:
+            lar[b] = half_area(alo, ahi)
+    # right sweep evaluates plane b-1 | b
+    best = INF
+    best_b = int(-1)
+    best_nl = int(0)
+    alo = wp.vec3(INF, INF, INF)
+    ahi = wp.vec3(-INF, -INF, -INF)
+    acc = int(0)
+    for i in range(nbins - 1):
+        b = nbins - 1 - i
+        acc += cnt[b]
+        alo = wp.min(alo, blo[b])
+        ahi = wp.max(ahi, bhi[b])
+        nl = lcn[b - 1]
+        if nl > 0 and acc > 0:
+            cost = lar[b - 1] * float(nl) + half_area(alo, ahi) * float(acc)
+            if cost < best:
+                best = cost
+                best_b = b - 1
+                best_nl = nl
+    ax_cost[out] = best
+    ax_nleft[out] = best_nl
+    ax_bin[out] = best_b
+
+
+@wp.kernel
+def eval_sweep(lb: int, num: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
+               lists: wp.array(dtype=int), tri_lo: wp.array(dtype=wp.vec3), tri_hi: wp.array(dtype=wp.vec3),
+               right_area: wp.array(dtype=float), ax_cost: wp.array(dtype=float), ax_nleft: wp.array(dtype=int),
+               ax_bin: wp.array(dtype=int)):
+    """Thread (node, axis): the plane sweep over the node's centroid-sorted list on that axis.
+    right_area[axis * num + p] holds the area of slots [p, end) from the right-to-left pass."""
+    k, axis = wp.tid()
+    n = lb + k
+    out = k * 3 + axis
+    ax_cost[out] = INF
+    ax_nleft[out] = 0
+    ax_bin[out] = -1
+    c = n_count[n]
+    if c <= 1:
+        return
+    s = n_start[n]
+    base = axis * num
+    alo = wp.vec3(INF, INF, INF)
+    ahi = wp.vec3(-INF, -INF, -INF)
+    for i in range(c):
+        p = s + c - 1 - i
+        prim = lists[base + p]
+        alo = wp.min(alo, tri_lo[prim])
+        ahi = wp.max(ahi, tri_hi[prim])
+        right_area[base + p] = half_area(alo, ahi)
+    best = INF
+    best_nl = int(0)
+    alo = wp.vec3(INF, INF, INF)
+    ahi = wp.vec3(-INF, -INF, -INF)
+    for i in range(1, c):
+        prim = lists[base + s + i - 1]
+        alo = wp.min(alo, tri_lo[prim])
+        ahi = wp.max(ahi, tri_hi[prim])
+        cost = half_area(alo, ahi) * float(i) + right_area[base + s + i] * float(c - i)
+        if cost < best:
+            best = cost
+            best_nl = i
+    ax_cost[out] = best
+    ax_nleft[out] = best_nl
+
+
+@wp.kernel
+def eval_median(lb: int, num: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
+                n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), lists: wp.array(dtype=int),
+                tri_lo: wp.array(dtype=wp.vec3), tri_hi: wp.array(dtype=wp.vec3), ax_cost: wp.array(dtype=float),
+                ax_nleft: wp.array(dtype=int), ax_bin: wp.array(dtype=int)):
+    """Thread (node, axis): the centroid median on the longest centroid axis, with its SAH cost
+    (for the stopping rule); other axes report no split."""
+    k, axis = wp.tid()
+    n = lb + k
+    out = k * 3 + axis
+    ax_cost[out] = INF
+    ax_nleft[out] = 0
+    ax_bin[out] = -1
+    c = n_count[n]
+    if c <= 1:
+        return
+    ext = n_chi[n] - n_clo[n]
+    longest = int(0)
+    if ext[1] > ext[longest]:
+        longest = 1
+    if ext[2] > ext[longest]:
+        longest = 2
+    if axis != longest:
+        return
+    s = n_start[n]
+    nl = c / 2
+    base = axis * num
+    llo = wp.vec3(INF, INF, INF)
+    lhi = wp.vec3(-INF, -INF, -INF)
+    rlo = wp.vec3(INF, INF, INF)
+    rhi = wp.vec3(-INF, -INF, -INF)
+    for i in range(c):
+        prim = lists[base + s + i]
+        if i < nl:
+            llo = wp.min(llo, tri_lo[prim])
+            lhi = wp.max(lhi, tri_hi[prim])
+        else:
+            rlo = wp.min(rlo, tri_lo[prim])
+            rhi = wp.max(rhi, tri_hi[prim])
+    ax_cost[out] = half_area(llo, lhi) * float(nl) + half_area(rlo, rhi) * float(c - nl)
+    ax_nleft[out] = nl
+
+
+@wp.kernel
+def split_nodes(lb: int, level: int, max_depth: int, max_leaf: int, cost_ratio: float, bin_rule: int, nlists: int,
+                n_count: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3),
+                n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), ax_cost: wp.array(dtype=float),
+                ax_nleft: wp.array(dtype=int), ax_bin: wp.array(dtype=int), s_rule: wp.array(dtype=int),
+                s_axis: wp.array(dtype=int), s_nleft: wp.array(dtype=int), s_bin: wp.array(dtype=int),
+                do_split: wp.array(dtype=int)):
+    """The stopping rule (leaf cost c*Ci vs Ct + Ci*(nL*AL + nR*AR)/A, Ct = 1, Ci = cost_ratio, leaves
+    at most max_leaf) and the depth guarantee: an SAH split is taken only if balanced halving can
+    still finish every child by max_depth; otherwise (or without a valid plane) split by index."""
+    k = wp.tid()
+    n = lb + k
+    c = n_count[n]
+    rule = RULE_LEAF
+    axis = int(0)
+    nleft = int(0)
+    sbin = int(-1)
+    if c > 1 and not (c <= max_leaf and level >= max_depth):
+        best = INF
+        for a in range(3):
+            if ax_cost[k * 3 + a] < best:
+                best = ax_cost[k * 3 + a]
+                axis = a
+        nl = ax_nleft[k * 3 + axis]
+        ok = best < INF and nl > 0 and nl < c
+        if ok:
+            if level + 1 + depth_need(wp.max(nl, c - nl), max_leaf) > max_depth:
+                ok = False
+        area = half_area(n_lo[n], n_hi[n])
+        split_cost = 1.0 + cost_ratio * float(c)
+        if ok and area > 0.0:
+            split_cost = 1.0 + cost_ratio * best / area
+        leaf_cost = cost_ratio * float(c)
+        if c <= max_leaf and (leaf_cost <= split_cost or not ok):
+            rule = RULE_LEAF
+        elif ok:
+            nleft = nl
+            if bin_rule != 0:
+                rule = RULE_BIN
+                sbin = ax_bin[k * 3 + axis]
+            else:
+                rule = RULE_INDEX
+        else:
+            # fallback by index: halves in the longest centroid axis' order (any order with one list)
+            rule = RULE_INDEX
+            nleft = c / 2
+            ext = n_chi[n] - n_clo[n]
+            axis = 0
+            if ext[1] > ext[axis]:
+                axis = 1
+            if ext[2] > ext[axis]:
+                axis = 2
+    if rule == RULE_INDEX and nlists == 1:
+        axis = 0
+    s_rule[k] = rule
+    s_axis[k] = axis
+    s_nleft[k] = nleft
+    s_bin[k] = sbin
+    if rule == RULE_LEAF:
+        do_split[k] = 0
+    else:
+        do_split[k] = 1
+
+
+@wp.kernel
+def emit_children(lb: int, le: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
+                  n_child: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3),
+                  n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), do_split: wp.array(dtype=int),
+                  child_off: wp.array(dtype=int), s_nleft: wp.array(dtype=int)):
+    k = wp.tid()
+    n = lb + k
+    if do_split[k] == 0:
+        n_child[n] = -1
+        return
+    left = le + 2 * child_off[k]
+    n_child[n] = left
+    s = n_start[n]
+    c = n_count[n]
+    nl = s_nleft[k]
+    empty_lo = wp.vec3(INF, INF, INF)
+    empty_hi = wp.vec3(-INF, -INF, -INF)
+    for j in range(2):
+        m = left + j
+        if j == 0:
+            n_start[m] = s
+            n_count[m] = nl
+        else:
+            n_start[m] = s + nl
+            n_count[m] = c - nl
+        n_child[m] = -1
+        n_lo[m] = empty_lo
+        n_hi[m] = empty_hi
+        n_clo[m] = empty_lo
+        n_chi[m] = empty_hi
+
+
+@wp.func
+def slice_range(s: int, c: int, sl: int, nslices: int):
+    return wp.vec2i(s + c * sl // nslices, s + c * (sl + 1) // nslices)
+
+
+@wp.kernel
+def mark_sides(lb: int, num: int, nbins: int, nslices: int, n_start: wp.array(dtype=int),
+               n_count: wp.array(dtype=int), n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3),
+               s_rule: wp.array(dtype=int), s_axis: wp.array(dtype=int), s_nleft: wp.array(dtype=int),
+               s_bin: wp.array(dtype=int), lists: wp.array(dtype=int), cent: wp.array(dtype=wp.vec3),
+               side: wp.array(dtype=int)):
+    """Thread (node, slice): side[prim] = 1 for primitives going left."""
+    t = wp.tid()
+    k = t // nslices
+    sl = t - k * nslices
+    rule = s_rule[k]
+    if rule == RULE_LEAF:
+        return
+    n = lb + k
+    s = n_start[n]
+    r = slice_range(s, n_count[n], sl, nslices)
+    axis = s_axis[k]
+    if rule == RULE_BIN:
+        clo = n_clo[n][axis]
+        scale = bin_scale(clo, n_chi[n][axis], nbins)
+        sb = s_bin[k]
+        for p in range(r[0], r[1]):
+            prim = lists[p]
+            if bin_of(cent[prim][axis], clo, scale, nbins) <= sb:
+                side[prim] = 1
+            else:
+                side[prim] = 0
+    else:
+        nl = s_nleft[k]
+        base = axis * num
+        for p in range(r[0], r[1]):
+            prim = lists[base + p]
+            if p - s < nl:
+                side[prim] = 1
+            else:
+                side[prim] = 0
+
+
+@wp.kernel
+def count_left(lb: int, base: int, nslices: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
+               s_rule: wp.array(dtype=int), lists: wp.array(dtype=int), side: wp.array(dtype=int),
+               slice_left: wp.array(dtype=int)):
+    t = wp.tid()
+    k = t // nslices
+    sl = t - k * nslices
+    slice_left[t] = 0
+    if s_rule[k] == RULE_LEAF:
+        return
+    n = lb + k
+    r = slice_range(n_start[n], n_count[n], sl, nslices)
+    acc = int(0)
+    for p in range(r[0], r[1]):
+        acc += side[lists[base + p]]
+    slice_left[t] = acc
+
+
+@wp.kernel
+def scatter_sides(lb: int, base: int, nslices: int, update_bounds: int, n_start: wp.array(dtype=int),
+                  n_count: wp.array(dtype=int), n_child: wp.array(dtype=int), s_rule: wp.array(dtype=int),
+                  s_nleft: wp.array(dtype=int), slice_off: wp.array(dtype=int), lists: wp.array(dtype=int),
+                  side: wp.array(dtype=int), tmp: wp.array(dtype=int), tri_lo: wp.array(dtype=wp.vec3),
+                  tri_hi: wp.array(dtype=wp.vec3), cent: wp.array(dtype=wp.vec3), n_lo: wp.array(dtype=wp.vec3),
+                  n_hi: wp.array(dtype=wp.vec3), n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3)):
+    """Thread (node, slice): the stable partition. A slice's left rank starts at its exclusive
+    scan offset within the node (slice_off, 0 with one slice); the children's bounds accumulate."""
+    t = wp.tid()
+    k = t // nslices
+    sl = t - k * nslices
+    if s_rule[k] == RULE_LEAF:
+        return
+    n = lb + k
+    s = n_start[n]
+    r = slice_range(s, n_count[n], sl, nslices)
+    nl = s_nleft[k]
+    lrank = int(0)
+    if nslices > 1:
+        lrank = slice_off[t] - slice_off[k * nslices]
+    rrank = (r[0] - s) - lrank
+    left = n_child[n]
+    for p in range(r[0], r[1]):
+        prim = lists[base + p]
+        m = left
+        if side[prim] != 0:
+            tmp[s + lrank] = prim
+            lrank += 1
+        else:
+            tmp[s + nl + rrank] = prim
+            rrank += 1
+            m = left + 1
+        if update_bounds != 0:
+            wp.atomic_min(n_lo, m, tri_lo[prim])
+            wp.atomic_max(n_hi, m, tri_hi[prim])
+            wp.atomic_min(n_clo, m, cent[prim])
+            wp.atomic_max(n_chi, m, cent[prim])
+
+
+@wp.kernel
+def copy_back(lb: int, base: int, nslices: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
+              s_rule: wp.array(dtype=int), tmp: wp.array(dtype=int), lists: wp.array(dtype=int)):
+    t = wp.tid()
+    k = t // nslices
+    sl = t - k * nslices
+    if s_rule[k] == RULE_LEAF:
+        return
+    n = lb + k
+    r = slice_range(n_start[n], n_count[n], sl, nslices)
+    for p in range(r[0], r[1]):
+        lists[base + p] = tmp[p]
+
+
+# ---------------------------------------------------------------- depth-first reorder
+
+
+@wp.kernel
+def subtree_sizes(lb: int, n_child: wp.array(dtype=int), size: wp.array(dtype=int)):
+    """One level, bottom-up: size = 1 + sizes of the two children."""
+    n = lb + wp.tid()
+    c = n_child[n]
+    if c < 0:
+        size[n] = 1
+    else:
+        size[n] = 1 + size[c] + size[c + 1]
+
+
+@wp.kernel
+def dfs_offsets(lb: int, n_child: wp.array(dtype=int), size: wp.array(dtype=int), dfs: wp.array(dtype=int)):
+    """One level, top-down: the left child follows its parent, the right child follows the left subtree."""
+    n = lb + wp.tid()
+    c = n_child[n]
+    if c >= 0:
+        dfs[c] = dfs[n] + 1
+        dfs[c + 1] = dfs[n] + 1 + size[c]
+
+
+@wp.kernel
+def emit_nodes(n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3), n_start: wp.array(dtype=int),
+               n_count: wp.array(dtype=int), n_child: wp.array(dtype=int), size: wp.array(dtype=int),
+               dfs: wp.array(dtype=int), nodes: wp.array(dtype=BvhNode)):
+    n = wp.tid()
+    d = dfs[n]
+    node = BvhNode()
+    node.lo = n_lo[n]
+    node.hi = n_hi[n]
+    node.skip = d + size[n]
+    c = n_child[n]
+    if c < 0:
+        node.first = n_start[n]
+        node.count = n_count[n]
+    else:
+        node.first = dfs[c + 1]
+        node.count = 0
+    nodes[d] = node
+
+
+@wp.kernel
+def reorder_tris(order: wp.array(dtype=int), src: wp.array(dtype=wp.vec3), dst: wp.array(dtype=wp.vec3)):
+    j = wp.tid()
+    p = order[j]
+    for k in range(3):
+        dst[3 * j + k] = src[3 * p + k]
+
+
+@wp.kernel
+def tree_stats(nodes: wp.array(dtype=BvhNode), cost_ratio: float, sah: wp.array(dtype=float),
+               leaf_hist: wp.array(dtype=int)):
+    """SAH cost relative to the root's area: sum of A_n/A_root * (1 for interior, Ci*count for leaves)."""
+    i = wp.tid()
+    n = nodes[i]
+    root = nodes[0]
+    ar = half_area(root.lo, root.hi)
+    a = half_area(n.lo, n.hi)
+    rel = float(1.0)
+    if ar > 0.0:
+        rel = a / ar
+    if n.count > 0:
+        wp.atomic_add(sah, 0, rel * cost_ratio * float(n.count))
+        wp.atomic_add(leaf_hist, n.count, 1)
+    else:
+        wp.atomic_add(sah, 0, rel)
+
+
+# ---------------------------------------------------------------- traversals
+
+
+@wp.func
+def test_leaf(h: BvhHandle, ray: Ray, node: BvhNode, tmin: float, best: Hit, any_hit: int) -> Hit:
+    out = best
+    for j in range(node.first, node.first + node.count):
+        out = test_prim(h.tris, ray, j, tmin, out)
+        if any_hit != 0 and out.prim >= 0:
+            return out
+    return out
+
+
+@wp.func
+def finish(h: BvhHandle, best: Hit) -> Hit:
+    out = best
+    if out.prim >= 0:
+        out.prim = h.prim_idx[out.prim]
+    else:
+        out.t = INF
+    return out
+
+
+@wp.func
+def walk_range(h: BvhHandle, ray: Ray, begin: int, end: int, tmin: float, best: Hit, any_hit: int) -> Hit:
+    """Stackless skip-pointer walk over the depth-first range [begin, end) (a whole subtree): a hit
+    interior node goes to i + 1, a leaf or a missed node to its skip. Indices only grow: it ends."""
+    out = best
+    i = begin
+    while i < end:
+        node = h.nodes[i]
+        out.cost += 1
+        b = ray_box(ray, node.lo, node.hi, tmin, out.t)
+        if b[0] <= b[1]:
+            if node.count > 0:
+                out = test_leaf(h, ray, node, tmin, out, any_hit)
+                if any_hit != 0 and out.prim >= 0:
+                    return out
+                i = node.skip
+            else:
+                i = i + 1
+        else:
+            i = node.skip
+    return out
+
+
+@wp.func
+def traverse_stackless(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
+    best = empty_hit()
+    best.t = tmax
+    best = walk_range(h, ray, 0, h.num_nodes, tmin, best, any_hit)
+    return finish(h, best)
+
+
+@wp.func
+def traverse_ordered(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
+    """Near child first; the far child goes on a local stack with its entry t, popped entries that
+    start beyond the best hit are dropped. One push per level: depth <= STACK_SIZE suffices."""
+    best = empty_hit()
+    best.t = tmax
+    root = h.nodes[0]
+    best.cost += 1
+    rb = ray_box(ray, root.lo, root.hi, tmin, tmax)
+    if not (rb[0] <= rb[1]):
+        return finish(h, best)
+    st_i = StackI()
+    st_t = StackF()
+    sp = int(0)
+    i = int(0)
+    steps = int(0)
+    while steps < h.num_nodes:
+        steps += 1
+        node = h.nodes[i]
+        nxt = int(-1)
+        if node.count > 0:
+            best = test_leaf(h, ray, node, tmin, best, any_hit)
+            if any_hit != 0 and best.prim >= 0:
+                return finish(h, best)
+        else:
+            l = i + 1
+            r = node.first
+            nl = h.nodes[l]
+            nr = h.nodes[r]
+            best.cost += 2
+            bl = ray_box(ray, nl.lo, nl.hi, tmin, best.t)
+            br = ray_box(ray, nr.lo, nr.hi, tmin, best.t)
+            hl = bl[0] <= bl[1]
+            hr = br[0] <= br[1]
+            if hl and hr:
+                if bl[0] <= br[0]:
+                    nxt = l
+                    st_i[sp] = r
+                    st_t[sp] = br[0]
+                else:
+                    nxt = r
+                    st_i[sp] = l
+                    st_t[sp] = bl[0]
+                sp += 1
+            elif hl:
+                nxt = l
+            elif hr:
+                nxt = r
+        while nxt < 0 and sp > 0:
+            sp -= 1
+            if st_t[sp] <= best.t:
+                nxt = st_i[sp]
+        if nxt < 0:
+            break
+        i = nxt
+    return finish(h, best)
+
+
+@wp.func
+def traverse_heap(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
+    """Closest-first: a binary min-heap on box entry t; the closest hit is final once the smallest
+    entry is beyond it. A child that does not fit the full heap is walked stacklessly at once."""
+    best = empty_hit()
+    best.t = tmax
+    root = h.nodes[0]
+    best.cost += 1
+    rb = ray_box(ray, root.lo, root.hi, tmin, tmax)
+    if not (rb[0] <= rb[1]):
+        return finish(h, best)
+    ht = HeapF()
+    hn = HeapI()
+    hsize = int(1)
+    ht[0] = rb[0]
+    hn[0] = 0
+    steps = int(0)
+    while hsize > 0 and steps < h.num_nodes:
+        steps += 1
+        # pop the minimum
+        t_top = ht[0]
+        i = hn[0]
+        hsize -= 1
+        lt = ht[hsize]
+        ln = hn[hsize]
+        j = int(0)
+        while True:
+            c = 2 * j + 1
+            if c >= hsize:
+                break
+            if c + 1 < hsize and ht[c + 1] < ht[c]:
+                c = c + 1
+            if ht[c] >= lt:
+                break
+            ht[j] = ht[c]
+            hn[j] = hn[c]
+            j = c
+        if hsize > 0:
+            ht[j] = lt
+            hn[j] = ln
+        if t_top > best.t:
+            break
+        node = h.nodes[i]
+        if node.count > 0:
+            best = test_leaf(h, ray, node, tmin, best, any_hit)
+            if any_hit != 0 and best.prim >= 0:
+                return finish(h, best)
+        else:
+            for side in range(2):
+                ch = i + 1
+                if side == 1:
+                    ch = node.first
+                cn = h.nodes[ch]
+                best.cost += 1
+                b = ray_box(ray, cn.lo, cn.hi, tmin, best.t)
+                if b[0] <= b[1]:
+                    if hsize < HEAP_SIZE:
+                        # push with sift-up
+                        j = hsize
+                        hsize += 1
+                        while j > 0:
+                            par = (j - 1) // 2
+                            if ht[par] <= b[0]:
+                                break
+                            ht[j] = ht[par]
+                            hn[j] = hn[par]
+                            j = par
+                        ht[j] = b[0]
+                        hn[j] = ch
+                    else:
+                        best = walk_range(h, ray, ch, cn.skip, tmin, best, any_hit)
+                        if any_hit != 0 and best.prim >= 0:
+                            return finish(h, best)
+    return finish(h, best)
+
+
+@wp.func
+def bvh_query(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, mode: int, any_hit: int) -> Hit:
+    ray = make_ray(o, d)
+    if not ray_valid(ray):
+        return empty_hit()
+    if mode == TRAV_ORDERED:
+        return traverse_ordered(h, ray, tmin, tmax, any_hit)
+    if mode == TRAV_HEAP:
+        return traverse_heap(h, ray, tmin, tmax, any_hit)
+    return traverse_stackless(h, ray, tmin, tmax, any_hit)
+
+
+@wp.func
+def bvh_closest_hit(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    """Closest hit with the traversal chosen at build time (handle.closest_mode)."""
+    return bvh_query(h, o, d, tmin, tmax, h.closest_mode, 0)
+
+
+@wp.func
+def bvh_any_hit(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    """Any hit (occlusion) with the traversal chosen at build time (handle.any_mode)."""
+    return bvh_query(h, o, d, tmin, tmax, h.any_mode, 1)
+
+
+@wp.func
+def bvh_closest_hit_stackless(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    return bvh_query(h, o, d, tmin, tmax, TRAV_STACKLESS, 0)
+
+
+@wp.func
+def bvh_any_hit_stackless(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    return bvh_query(h, o, d, tmin, tmax, TRAV_STACKLESS, 1)
+
+
+@wp.func
+def bvh_closest_hit_ordered(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    return bvh_query(h, o, d, tmin, tmax, TRAV_ORDERED, 0)
+
+
+@wp.func
+def bvh_any_hit_ordered(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    return bvh_query(h, o, d, tmin, tmax, TRAV_ORDERED, 1)
+
+
+@wp.func
+def bvh_closest_hit_heap(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    return bvh_query(h, o, d, tmin, tmax, TRAV_HEAP, 0)
+
+
+@wp.func
+def bvh_any_hit_heap(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    return bvh_query(h, o, d, tmin, tmax, TRAV_HEAP, 1)

@@ -1,0 +1,450 @@
+"""irregular_grid: Perard-Gayot, Kalojanov, Slusallek 2017 (design note ../shared/design/irregular-grid.md).
+
+Pass order: scene box -> top refs (exact filter) -> octree levels -> concatenation -> SAH merging
+-> voxel-map flattening -> cell expansion. Every pass is a Warp kernel sequence; the host only reads
+back scalar sizes (scan totals), so builds are deterministic."""
+
+import math
+import time
+
+import numpy as np
+import warp as wp
+
+from .kernels import irregular_grid as K
+
+from .accel import Accel, register
+
+PRESETS = {
+    "default": {"top_density": 0.12, "second_density": 2.4},
+    "paper": {"top_density": 0.15, "second_density": 3.0},  # hagrid README's "match the paper"
+}
+
+# virtual resolution per axis stays below this, so voxel coordinates and map targets fit in int32
+MAX_VRES = 1 << 29
+
+
+def _scan(src: wp.array, n: int):
+    """Exclusive scan of src[0:n+1] (src[n] must be 0); returns (offsets, total)."""
+    out = wp.empty(n + 1, dtype=int, device=src.device)
+    wp.utils.array_scan(src, out, inclusive=False)
+    return out, int(out[n : n + 1].numpy()[0])
+
+
+@register("irregular_grid")
+class IrregularGridAccel(Accel):
+    handle_type = K.IrregularGrid
+    closest_fn = K.irregular_grid_closest_hit
+    any_fn = K.irregular_grid_any_hit
+
+    @classmethod
+    def defaults(cls):
+        return {
+            "preset": "default",
+            "top_density": None,  # None: from the preset (0.12)
+            "second_density": None,  # None: from the preset (2.4)
+            "merge_alpha": 0.995,
+            "flatten": True,
+            "expansion_passes": 3,
+            "expansion_subset_only": True,
+            "max_memory_bytes": 8 << 30,
+            "keep_stages": False,  # tests: numpy snapshots of cells/refs/map after every pass
+        }
+
+    def _check_params(self):
+        super()._check_params()
+        preset = self.param("preset")
+        if preset not in PRESETS:
+            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+        for name in ("top_density", "second_density"):
+            x = self.param(name)
+            if x is None:
+                continue
+            if isinstance(x, bool) or not isinstance(x, (int, float)):
+                raise TypeError(f"{name} must be a number, got {type(x).__name__}")
+            if not (math.isfinite(x) and x > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {x}")
+        a = self.param("merge_alpha")
+        if isinstance(a, bool) or not isinstance(a, (int, float)) or not math.isfinite(a):
+            raise TypeError(f"merge_alpha must be a finite number, got {a!r}")
+        if a > 1.0:
+            raise ValueError(f"merge_alpha must be <= 1 (the merge loop would never stop), got {a}")
+        e = self.param("expansion_passes")
+        if isinstance(e, bool) or not isinstance(e, int) or e < 0:
+            raise ValueError(f"expansion_passes must be an int >= 0, got {e!r}")
+        for name in ("expansion_subset_only", "flatten", "keep_stages"):
+            if not isinstance(self.param(name), bool):
+                raise TypeError(f"{name} must be a bool")
+        m = self.param("max_memory_bytes")
+        if isinstance(m, bool) or not isinstance(m, int) or m <= 0:
+            raise ValueError(f"max_memory_bytes must be a positive int, got {m!r}")
+
+    def density(self, name):
+        x = self.param(name)
+        return float(PRESETS[self.param("preset")][name] if x is None else x)
+
+    def _modules(self):
+        return [K]
+
+    # ---- helpers
+    def _mem_check(self, what, nbytes):
+        if nbytes > self.param("max_memory_bytes"):
+            raise MemoryError(f"irregular_grid: {what} needs {nbytes / 2**20:.1f} MiB > max_memory_bytes "
+                              f"({self.param('max_memory_bytes') / 2**20:.1f} MiB)")
+
+    def _launch(self, kernel, dim, inputs):
+        wp.launch(kernel, dim, inputs, device=self.device)
+
+    def _tick(self, name):
+        wp.synchronize_device(self.device)
+        now = time.perf_counter()
+        self._pass_seconds[name] = self._pass_seconds.get(name, 0.0) + now - self._t_last
+        self._t_last = now
+
+    def _snapshot(self, name):
+        if self.param("keep_stages"):
+            self.stages[name] = {
+                "cell_lo": self._cell_lo.numpy().copy(),
+                "cell_hi": self._cell_hi.numpy().copy(),
+                "refs": self._refs.numpy().copy(),
+                "voxel_map": self._map.numpy().copy(),
+            }
+
+    # ---- the build
+    def _build(self):
+        dev = self.device
+        n = self.scene.num_triangles
+        self.stages = {}
+        self._pass_seconds = {}
+        self._t_last = time.perf_counter()
+        tris = self.triangles()
+        verts = self.scene.tri_verts_array(dev)  # (v0, v1, v2) whatever the triangle test
+        self._verts = verts
+
+        info = self._scene_box(verts, n)
+        self._tick("scene_box")
+        lvl_lo, ref_prim, ref_cell, depth = self._top_refs(verts, n, info)
+        self._tick("top_refs")
+        levels, kept = self._octree(verts, info, lvl_lo, ref_prim, ref_cell, depth)
+        self._tick("octree_levels")
+        self._concat(levels, kept)
+        self._tick("concatenate")
+        self._snapshot("build")
+        self.stats["cells_initial"] = self._num_cells
+        self.stats["refs_initial"] = self._num_refs
+
+        self._merge()
+        self._tick("merge")
+        self._snapshot("merge")
+        if self.param("flatten"):
+            self._flatten(levels)
+            self._tick("flatten")
+            self._snapshot("flatten")
+        self._expand()
+        self._tick("expand")
+
+        h = K.IrregularGrid()
+        h.tris = tris
+        h.info = self.info
+        h.voxel_map = self._map
+        h.cell_lo = self._cell_lo
+        h.cell_hi = self._cell_hi
+        h.refs = self._refs
+        v = self._vres
+        # each step moves the voxel forward on at least one axis: the loop ends by itself,
+        # the cap only guards against a broken structure
+        h.max_steps = int(v[0] + v[1] + v[2] + 8)
+        self.handle = h
+        self.arrays["voxel_map"] = self._map
+        self.arrays["cell_lo"] = self._cell_lo
+        self.arrays["cell_hi"] = self._cell_hi
+        self.arrays["refs"] = self._refs
+        self.stats.update(
+            cells=self._num_cells,
+            refs=self._num_refs,
+            map_words=int(self._map.shape[0]),
+            shift=self._shift,
+            top_dims=tuple(int(x) for x in self._dims),
+            virtual_resolution=tuple(int(x) for x in v),
+            levels=len(levels),
+            pass_seconds=dict(self._pass_seconds),
+            refs_per_triangle=self._num_refs / max(1, n),
+            top_density=self.density("top_density"),
+            second_density=self.density("second_density"),
+        )
+
+    def _scene_box(self, verts, n):
+        dev = self.device
+        lo = wp.full(3, float("inf"), dtype=float, device=dev)
+        hi = wp.full(3, float("-inf"), dtype=float, device=dev)
+        self._launch(K.k_scene_bounds, n, [verts, lo, hi])
+        b0lo = lo.numpy().astype(np.float64)
+        b0hi = hi.numpy().astype(np.float64)
+        e = b0hi - b0lo
+        emax = float(e.max())
+        if not emax > 0.0:  # every triangle is one point
+            emax = max(1.0, float(np.abs(b0lo).max()) * 1e-3)
+        # flat-scene guard: a zero extent would give an infinite resolution and a zero-size voxel
+        e = np.maximum(e, 1e-4 * emax)
+        r = (self.density("top_density") * n / float(np.prod(e))) ** (1.0 / 3.0)
+        dims = np.maximum(1, np.floor(e * r)).astype(np.int64)
+        dims += dims % 2
+        # cap so the top grid cannot exhaust memory on absurd aspect ratios
+        self._mem_check("top grid", int(np.prod(dims)) * 40)
+        pad = np.maximum(0.001 * e, 64.0 * np.spacing(np.maximum(np.abs(b0lo), np.abs(b0hi)).astype(np.float32)))
+        bmin = (b0lo - pad).astype(np.float32)
+        bmax = (b0hi + pad).astype(np.float32)
+        self._bmin, self._bmax = bmin, bmax
+        self._dims = dims
+        self._ext = bmax.astype(np.float64) - bmin.astype(np.float64)
+        info = K.GridInfo()
+        info.bmin = wp.vec3(*bmin.tolist())
+        info.bmax = wp.vec3(*bmax.tolist())
+        info.dims = wp.vec3i(*dims.tolist())
+        return info
+
+    def _top_refs(self, verts, n, info):
+        dev = self.device
+        dims = self._dims
+        ntop = int(np.prod(dims))
+        self._ntop = ntop
+        top_scale = wp.vec3(*(dims / self._ext).astype(np.float32).tolist())
+        counts = wp.zeros(n + 1, dtype=int, device=dev)
+        self._launch(K.k_top_count, n, [verts, info.bmin, top_scale, info.dims, counts])
+        offsets, r0 = _scan(counts, n)
+        self._mem_check("top-level references", r0 * 16)
+        ref_prim = wp.empty(max(r0, 1), dtype=int, device=dev)
+        ref_cell = wp.empty(max(r0, 1), dtype=int, device=dev)
+        cell_count = wp.zeros(ntop, dtype=int, device=dev)
+        self._launch(K.k_top_emit, n, [verts, info.bmin, top_scale, info.dims, offsets, ref_prim, ref_cell, cell_count])
+        # per-top-cell octree depth from the (unfiltered) bbox counts; S = max depth
+        max_shift = 0
+        while (int(dims.max()) << (max_shift + 1)) < MAX_VRES:
+            max_shift += 1
+        depth = wp.empty(ntop, dtype=int, device=dev)
+        max_depth = wp.zeros(1, dtype=int, device=dev)
+        cell_ext = wp.vec3(*(self._ext / dims).tolist())
+        self._launch(K.k_top_depth, ntop, [cell_ext, self.density("second_density"), max_shift, cell_count, depth,
+                                            max_depth])
+        s = int(max_depth.numpy()[0])
+        self._shift = s
+        vres = dims << s
+        self._vres = vres
+        info.shift = s
+        info.vres = wp.vec3i(*vres.tolist())
+        info.h = wp.vec3(*(self._ext / vres).astype(np.float32).tolist())
+        info.g = wp.vec3(*(vres / self._ext).astype(np.float32).tolist())
+        self.info = info
+        lvl_lo = wp.empty(ntop, dtype=wp.vec3i, device=dev)
+        self._launch(K.k_top_cells, ntop, [info, lvl_lo])
+        if r0 > 0:
+            self._launch(K.k_top_filter, r0, [verts, info, lvl_lo, ref_prim, ref_cell])
+        self._r0 = r0
+        self.stats["top_refs_bbox"] = r0
+        return lvl_lo, ref_prim, ref_cell, depth
+
+    def _octree(self, verts, info, lvl_lo, ref_prim, ref_cell, remaining):
+        """Level by level: mark splits -> keep flags / child masks (exact test) -> stable emit."""
+        dev = self.device
+        levels = []  # (lo, split, split_off, count, side, offset)
+        kept = []  # (prim, global cell) arrays of the refs that stay in their level's leaves
+        ncells = self._ntop
+        nrefs = self._r0
+        side = 1 << self._shift
+        offset = 0
+        while True:
+            split = wp.zeros(ncells + 1, dtype=int, device=dev)
+            if nrefs > 0:
+                self._launch(K.k_mark_split, nrefs, [info, ref_cell, lvl_lo, remaining, split])
+            self._launch(K.k_dec_remaining, self._ntop, [remaining])
+            split_off, nsplit = _scan(split, ncells)
+            if nsplit > 0:
+                self._mem_check("octree level", 8 * nsplit * 40 + nrefs * 40)
+            kflag = wp.zeros(nrefs + 1, dtype=int, device=dev)
+            mask = wp.zeros(nrefs + 1, dtype=int, device=dev)
+            nchild = wp.zeros(nrefs + 1, dtype=int, device=dev)
+            half = side // 2
+            if nrefs > 0:
+                self._launch(K.k_classify, nrefs, [verts, info, ref_prim, ref_cell, lvl_lo, half, split, kflag, mask,
+                                                    nchild])
+            kept_off, nkept = _scan(kflag, nrefs)
+            child_off, nchildren = _scan(nchild, nrefs)
+            out_prim = wp.empty(max(nkept, 1), dtype=int, device=dev)
+            out_cell = wp.empty(max(nkept, 1), dtype=int, device=dev)
+            new_prim = wp.empty(max(nchildren, 1), dtype=int, device=dev)
+            new_cell = wp.empty(max(nchildren, 1), dtype=int, device=dev)
+            if nrefs > 0:
+                self._launch(K.k_emit_level, nrefs, [ref_prim, ref_cell, kflag, kept_off, mask, child_off, split_off,
+                                                      offset, out_prim, out_cell, new_prim, new_cell])
+            kept.append((out_prim, out_cell, nkept))
+            levels.append((lvl_lo, split, split_off, ncells, side, offset))
+            if nsplit == 0:
+                break
+            next_lo = wp.empty(8 * nsplit, dtype=wp.vec3i, device=dev)
+            self._launch(K.k_make_children, ncells, [lvl_lo, split, split_off, half, next_lo])
+            offset += ncells
+            lvl_lo, ncells, side = next_lo, 8 * nsplit, half
+            ref_prim, ref_cell, nrefs = new_prim, new_cell, nchildren
+        return levels, kept
+
+    def _concat(self, levels, kept):
+        dev = self.device
+        last = levels[-1]
+        words = last[5] + last[3]
+        self._mem_check("initial grid", words * 60)
+        g_lo = wp.empty(words, dtype=wp.vec3i, device=dev)
+        g_side = wp.empty(words, dtype=int, device=dev)
+        g_leaf = wp.zeros(words + 1, dtype=int, device=dev)
+        g_child = wp.empty(words, dtype=int, device=dev)
+        for lo, split, split_off, count, side, offset in levels:
+            self._launch(K.k_level_to_global, count, [lo, split, split_off, offset, offset + count, side, g_lo, g_side,
+                                                       g_leaf, g_child])
+        cid, ncells = _scan(g_leaf, words)
+        voxel_map = wp.empty(words, dtype=int, device=dev)
+        cell_lo = wp.empty(ncells, dtype=wp.vec4i, device=dev)
+        cell_hi = wp.empty(ncells, dtype=wp.vec4i, device=dev)
+        self._launch(K.k_build_map_cells, words, [g_lo, g_side, g_leaf, g_child, cid, voxel_map, cell_lo, cell_hi])
+        nrefs = sum(k[2] for k in kept)
+        keys = wp.empty(max(2 * nrefs, 2), dtype=int, device=dev)
+        vals = wp.empty(max(2 * nrefs, 2), dtype=int, device=dev)
+        gcell = wp.empty(max(nrefs, 1), dtype=int, device=dev)
+        o = 0
+        for prim, cell, cnt in kept:
+            if cnt:
+                wp.copy(vals, prim, dest_offset=o, count=cnt)
+                wp.copy(gcell, cell, dest_offset=o, count=cnt)
+                o += cnt
+        refs = wp.empty(max(nrefs, 1), dtype=int, device=dev)
+        if nrefs > 0:
+            self._launch(K.k_ref_keys, nrefs, [gcell, cid, keys])
+            # stable: refs of a cell come from one level, already ascending by primitive
+            wp.utils.radix_sort_pairs(keys, vals, nrefs, end_bit=max(1, int(ncells).bit_length()))
+            self._launch(K.k_ref_ranges, nrefs, [keys, nrefs, cell_lo, cell_hi])
+            wp.copy(refs, vals, count=nrefs)
+        self._map, self._cell_lo, self._cell_hi, self._refs = voxel_map, cell_lo, cell_hi, refs
+        self._num_cells, self._num_refs = ncells, nrefs
+        self._level_words = [(lv[5], lv[3]) for lv in levels]
+        self._check_ascending("build")
+
+    def _check_ascending(self, where):
+        bad = wp.zeros(1, dtype=int, device=self.device)
+        self._launch(K.k_check_ascending, self._num_cells, [self._cell_lo, self._cell_hi, self._refs, bad])
+        nbad = int(bad.numpy()[0])
+        if nbad:
+            raise RuntimeError(f"irregular_grid: {nbad} references out of order after {where} (build bug)")
+
+    # ---- SAH merging
+    def _merge(self):
+        alpha = float(self.param("merge_alpha"))
+        self.stats["merge_rounds"] = 0
+        self.stats["merge_passes_cells"] = []
+        if alpha <= 0.0:
+            return
+        rounds = 0
+        while True:
+            before = self._num_cells
+            sched = (1 << (rounds + 1)) - 1 if rounds <= 3 else 0
+            for axis in range(3):
+                self._merge_pass(axis, sched)
+                self.stats["merge_passes_cells"].append(self._num_cells)
+                if self.param("keep_stages"):
+                    self._snapshot(f"merge_pass_{rounds}_{axis}")
+            rounds += 1
+            if not (self._num_cells < alpha * before):
+                break
+        self.stats["merge_rounds"] = rounds
+        self._check_ascending("merge")
+
+    def _merge_pass(self, axis, sched):
+        dev = self.device
+        n = self._num_cells
+        nxt = wp.empty(n, dtype=int, device=dev)
+        prv = wp.full(n, -1, dtype=int, device=dev)
+        ucount = wp.empty(n, dtype=int, device=dev)
+        self._launch(K.k_merge_propose, n, [self.info, self._map, self._cell_lo, self._cell_hi, self._refs, axis, sched,
+                                            nxt, prv, ucount])
+        partner = wp.full(n, -1, dtype=int, device=dev)
+        absorbed = wp.zeros(n, dtype=int, device=dev)
+        self._launch(K.k_merge_match, n, [nxt, prv, partner, absorbed])
+        keep = wp.zeros(n + 1, dtype=int, device=dev)
+        newcount = wp.zeros(n + 1, dtype=int, device=dev)
+        self._launch(K.k_merge_sizes, n, [self._cell_lo, self._cell_hi, partner, absorbed, ucount, keep, newcount])
+        new_index, ncells = _scan(keep, n)
+        if ncells == n:
+            return
+        ref_off, nrefs = _scan(newcount, n)
+        out_lo = wp.empty(ncells, dtype=wp.vec4i, device=dev)
+        out_hi = wp.empty(ncells, dtype=wp.vec4i, device=dev)
+        out_refs = wp.empty(max(nrefs, 1), dtype=int, device=dev)
+        new_id = wp.empty(n, dtype=int, device=dev)
+        self._launch(K.k_merge_emit, n, [self._cell_lo, self._cell_hi, self._refs, partner, absorbed, new_index, ref_off,
+                                         out_lo, out_hi, out_refs, new_id])
+        self._launch(K.k_map_remap, self._map.shape[0], [self._map, new_id])
+        self._cell_lo, self._cell_hi, self._refs = out_lo, out_hi, out_refs
+        self._num_cells, self._num_refs = ncells, nrefs
+
+    # ---- flattening
+    def _flatten(self, levels):
+        dev = self.device
+        old = self._map
+        words = old.shape[0]
+        depth = wp.zeros(words, dtype=int, device=dev)
+        for offset, count in reversed(self._level_words):
+            self._launch(K.k_collapse, count, [old, depth, offset])
+        node_off = wp.full(words, -1, dtype=int, device=dev)
+        base = self._ntop
+        nlev = len(self._level_words)
+        roots = list(range(0, nlev, 3))
+        for lv in roots:
+            offset, count = self._level_words[lv]
+            sizes = wp.zeros(count + 1, dtype=int, device=dev)
+            self._launch(K.k_node_sizes, count, [old, depth, offset, sizes])
+            scanned, total = _scan(sizes, count)
+            self._launch(K.k_node_offsets, count, [old, offset, base, scanned, node_off])
+            base += total
+        self._mem_check("flattened voxel map", base * 4)
+        new = wp.empty(base, dtype=int, device=dev)
+        self._launch(K.k_flat_top, self._ntop, [old, depth, node_off, new])
+        for lv in roots:
+            offset, count = self._level_words[lv]
+            slots = 1 << (3 * min(3, nlev - 1 - lv))
+            if slots > 1:
+                self._launch(K.k_flat_fill, (count, slots), [old, depth, node_off, offset, new])
+        self._map = new
+
+    # ---- expansion
+    def _expand(self):
+        passes = self.param("expansion_passes")
+        if passes == 0 or self._num_cells == 0:
+            return
+        dev = self.device
+        n = self._num_cells
+        subset_only = 1 if self.param("expansion_subset_only") else 0
+        tri_lo = wp.empty(self.scene.num_triangles, dtype=wp.vec3, device=dev)
+        tri_hi = wp.empty(self.scene.num_triangles, dtype=wp.vec3, device=dev)
+        if not subset_only:
+            self._launch(K.k_tri_boxes, self.scene.num_triangles, [self._verts, tri_lo, tri_hi])
+        retry = wp.full(n, 7, dtype=int, device=dev)
+        lo_b = wp.empty(n, dtype=wp.vec4i, device=dev)
+        hi_b = wp.empty(n, dtype=wp.vec4i, device=dev)
+        for p in range(passes):
+            for axis in range(3):
+                self._launch(K.k_expand_axis, n, [self.info, self._map, self._cell_lo, self._cell_hi, self._refs, tri_lo,
+                                                  tri_hi, axis, subset_only, retry, lo_b, hi_b])
+                self._cell_lo, lo_b = lo_b, self._cell_lo
+                self._cell_hi, hi_b = hi_b, self._cell_hi
+            self._snapshot(f"expand_{p}")
+
+    # ---- test helpers
+    def lookup_voxels(self, voxels, voxel_map=None):
+        """Owning cell of each voxel (int (M, 3)) through the given (or the final) voxel map."""
+        dev = self.device
+        vm = self._map if voxel_map is None else wp.array(np.asarray(voxel_map, dtype=np.int32), dtype=int, device=dev)
+        vx = wp.array(np.ascontiguousarray(voxels, dtype=np.int32), dtype=wp.vec3i, device=dev)
+        out = wp.empty(vx.shape[0], dtype=int, device=dev)
+        self._launch(K.k_lookup_voxels, vx.shape[0], [self.info, vm, vx, out])
+        return out.numpy()
+
+    def cell_world_boxes(self, cell_lo, cell_hi):
+        """World boxes of integer cell bounds, by the same formula as the kernels (float32)."""
+        h = np.array([self.info.h[0], self.info.h[1], self.info.h[2]], dtype=np.float32)
+        return (self._bmin + cell_lo[:, :3].astype(np.float32) * h, self._bmin + cell_hi[:, :3].astype(np.float32) * h)

@@ -70,14 +70,14 @@ class RaySet:
         return wa.Hits(**{k: a.numpy().copy() for k, a in self.out.items()})
 
 
-def time_trace(accel, rs, threads, repeats):
+def time_trace(accel, rs, threads, repeats, stat=statistics.median):
     rs.trace(accel, threads)  # warm-up
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         rs.trace(accel, threads)
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return stat(times)
 
 
 def make_rays(scene, width, height, device, inside):
@@ -131,59 +131,76 @@ def write_png(path, panels, width, height, vmax):
     img.save(path)
 
 
+def thread_modes(device):
+    """(all threads, thread counts to time): [1, all] on the CPU, [1] on a GPU."""
+    all_threads = default_threads() if wp.get_device(device).is_cpu else 1
+    return all_threads, ([1] if all_threads == 1 else [1, all_threads])
+
+
+def bench_variant(scene, kind, label, params, ray_sets, modes, refs, oracle, args, device):
+    """Builds one (kind, params) and times/compares it on ray_sets. ``refs`` (ray-set name ->
+    (hits, speed entry)) is filled by the first warp_mesh default row, which must come first.
+    Returns (row, panel); panel is None without a primary ray set or when the build failed."""
+    try:
+        builds = []
+        accel = None
+        for _ in range(args.build_repeats):
+            accel = wa.build(scene, kind, device=device, **params)
+            builds.append(accel.stats["build_seconds"])
+    except Exception as e:  # a kind that cannot build this scene is reported, not hidden
+        log(f"    build failed: {e!r}")
+        return {"kind": kind, "variant": label, "error": repr(e)}, None
+    row = {"kind": kind, "variant": label, "params": params, "build_seconds": statistics.median(builds),
+           "memory_bytes": accel.stats["memory_bytes"],
+           "stats": {k: v for k, v in accel.stats.items() if isinstance(v, (int, float, str, dict, list))},
+           "rays": {}}
+    panel = None
+    is_ref = kind == "warp_mesh" and label == "default" and not params
+    for rs in ray_sets:
+        entry = {"n": rs.n}
+        for th in modes:
+            sec = time_trace(accel, rs, th, args.repeats, getattr(args, "trace_stat", statistics.median))
+            entry[f"mrays_{th}t"] = rs.n / sec / 1e6
+        hits = rs.hits()
+        entry["mean_cost"] = float(hits.cost.mean())
+        entry["hit_rays"] = int((hits.prim != -1).sum())
+        if is_ref and rs.name not in refs:
+            refs[rs.name] = (hits, entry)
+        else:
+            cmp = wa.compare(hits, refs[rs.name][0], scene, rs.o_np, rs.d_np, 0.0, rs.tmax_np,
+                             any_hit=rs.any_hit, oracle=oracle)
+            entry["compare"] = cmp.as_dict()
+            entry["compare"]["ours_wrong_rays"] = cmp.ours_wrong_rays[:20]
+            entry["compare"]["ref_wrong_rays"] = cmp.ref_wrong_rays[:20]
+        for th in modes:
+            entry[f"ratio_{th}t"] = entry[f"mrays_{th}t"] / refs[rs.name][1][f"mrays_{th}t"]
+        if rs.name == "primary":
+            panel = (f"{kind} [{label}]", shade(scene, hits, rs.d_np, args.width, args.height),
+                     hits.cost, float(hits.cost.mean()))
+        row["rays"][rs.name] = entry
+    return row, panel
+
+
 def bench_scene(scene, args, device, inside):
     log(f"== {scene.name}: {scene.num_triangles} triangles, device {device}")
     ray_sets = make_rays(scene, args.width, args.height, device, inside)
     kinds = args.kinds or [k for k in wa.kinds() if k != "brute_force" or scene.num_triangles <= BRUTE_FORCE_MAX_TRIS]
     if "warp_mesh" not in kinds:
         kinds = ["warp_mesh"] + kinds
-    all_threads = default_threads() if wp.get_device(device).is_cpu else 1
-    thread_modes = [1] if all_threads == 1 else [1, all_threads]
+    all_threads, modes = thread_modes(device)
     rows = []
-    ref_hits = {}
-    ref_speed = {}
+    refs = {}
     panels = []
     oracle = wa.Oracle(scene)
     for kind in kinds:
         for label, params in variants_for(kind, args.variants):
             log(f"  {kind} [{label}] ...")
-            try:
-                builds = []
-                accel = None
-                for _ in range(args.build_repeats):
-                    accel = wa.build(scene, kind, device=device, **params)
-                    builds.append(accel.stats["build_seconds"])
-            except Exception as e:  # a kind that cannot build this scene is reported, not hidden
-                log(f"    build failed: {e!r}")
-                rows.append({"kind": kind, "variant": label, "error": repr(e)})
-                continue
-            row = {"kind": kind, "variant": label, "params": params, "build_seconds": statistics.median(builds),
-                   "memory_bytes": accel.stats["memory_bytes"],
-                   "stats": {k: v for k, v in accel.stats.items() if isinstance(v, (int, float, str, dict, list))},
-                   "rays": {}}
-            for rs in ray_sets:
-                entry = {"n": rs.n}
-                for th in thread_modes:
-                    sec = time_trace(accel, rs, th, args.repeats)
-                    entry[f"mrays_{th}t"] = rs.n / sec / 1e6
-                hits = rs.hits()
-                entry["mean_cost"] = float(hits.cost.mean())
-                if kind == "warp_mesh" and label == "default":
-                    ref_hits[rs.name] = hits
-                    ref_speed[rs.name] = entry
-                else:
-                    cmp = wa.compare(hits, ref_hits[rs.name], scene, rs.o_np, rs.d_np, 0.0, rs.tmax_np,
-                                     any_hit=rs.any_hit, oracle=oracle)
-                    entry["compare"] = cmp.as_dict()
-                    entry["compare"]["ours_wrong_rays"] = cmp.ours_wrong_rays[:20]
-                    entry["compare"]["ref_wrong_rays"] = cmp.ref_wrong_rays[:20]
-                for th in thread_modes:
-                    entry[f"ratio_{th}t"] = entry[f"mrays_{th}t"] / ref_speed[rs.name][f"mrays_{th}t"]
-                if rs.name == "primary":
-                    panels.append((f"{kind} [{label}]", shade(scene, hits, rs.d_np, args.width, args.height),
-                                   hits.cost, float(hits.cost.mean())))
-                row["rays"][rs.name] = entry
+            row, panel = bench_variant(scene, kind, label, params, ray_sets, modes, refs, oracle, args, device)
             rows.append(row)
+            if "error" in row:
+                continue
+            if panel is not None:
+                panels.append(panel)
             p = row["rays"]["primary"]
             log(f"    build {row['build_seconds']:.3f}s  mem {row['memory_bytes'] / 2**20:.2f} MiB  "
                 f"primary {p['mrays_1t']:.2f} MRay/s (x{p['ratio_1t']:.2f})")
@@ -193,8 +210,11 @@ def bench_scene(scene, args, device, inside):
         png = os.path.join(args.out, f"{safe(scene.name)}.png")
         write_png(png, [(l, s, heat(c, vmax, args.width, args.height), m) for l, s, c, m in panels],
                   args.width, args.height, vmax)
-    return {"scene": scene.name, "triangles": scene.num_triangles, "inside_view": inside,
-            "resolution": [args.width, args.height], "threads_all": all_threads, "rows": rows, "png": png}
+    result = {"scene": scene.name, "triangles": scene.num_triangles, "inside_view": inside,
+              "resolution": [args.width, args.height], "threads_all": all_threads, "rows": rows, "png": png}
+    if getattr(args, "keep_panels", False):  # numpy images for the report's composite (not JSON)
+        result["panels"] = panels
+    return result
 
 
 def safe(name):

@@ -1,7 +1,7 @@
 """Sweep of the two-level grid's densities (top_density = lambda1 x leaf_density = lambda2) on two
 scenes: build time, memory, single-thread primary-ray MRay/s and its ratio to warp_mesh on the same
 rays in the same process (compile and warm-up excluded; min of --repeats timed traces; build time
-is the median of --build-repeats builds). Optionally the exact leaf test off, and uniform_grid
+is the min of --build-repeats builds). Optionally the exact leaf test off, and uniform_grid
 builds at similar memory for the build-time comparison.
 
     python bench/sweep_two_level.py [--width 320 --height 240] [--scenes utah_teapot dabrovic_sponza]
@@ -24,14 +24,20 @@ from warp_accel import rays as R  # noqa: E402
 INTERIOR_HINTS = ("sponza", "bathroom", "kitchen", "room")
 
 
-def trace_time(accel, o, d, t0, t1, out, repeats):
-    accel.trace_device(o, d, t0, t1, False, out, 1)  # warm-up
-    best = np.inf
+def trace_times(accels, o, d, t0, t1, out, repeats):
+    """Min over repeats of one single-thread trace per structure, alternating between them so a
+    load change on the shared machine hits all alike. Returns the times and the last mean cost."""
+    best = [np.inf] * len(accels)
+    cost = [0.0] * len(accels)
+    for a in accels:
+        a.trace_device(o, d, t0, t1, False, out, 1)  # warm-up
     for _ in range(repeats):
-        t = time.perf_counter()
-        accel.trace_device(o, d, t0, t1, False, out, 1)
-        best = min(best, time.perf_counter() - t)
-    return best
+        for i, a in enumerate(accels):
+            t = time.perf_counter()
+            a.trace_device(o, d, t0, t1, False, out, 1)
+            best[i] = min(best[i], time.perf_counter() - t)
+            cost[i] = float(out["cost"].numpy().mean())
+    return best, cost
 
 
 def build_time(scene, kind, repeats, **params):
@@ -40,7 +46,7 @@ def build_time(scene, kind, repeats, **params):
     for _ in range(repeats):
         accel = wa.build(scene, kind, **params)
         times.append(accel.stats["build_seconds"])
-    return accel, statistics.median(times)
+    return accel, min(times)
 
 
 def main():
@@ -50,7 +56,7 @@ def main():
     ap.add_argument("--leaf", nargs="+", type=float, default=[0.6, 1.2, 3.0])
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--build-repeats", type=int, default=3)
     ap.add_argument("--uniform", nargs="*", type=float, default=[0.5, 1.0, 2.0, 4.0],
                     help="uniform_grid densities to build for the build-time comparison")
@@ -78,10 +84,7 @@ def main():
         for lt, ll, exact in rows:
             acc, bt = build_time(scene, "two_level_grid", args.build_repeats, top_density=lt, leaf_density=ll,
                                  exact_leaf_test=exact)
-            # interleave the reference so both see the same machine load
-            t_ref = trace_time(ref, o, d, t0, t1, out, args.repeats)
-            t_acc = trace_time(acc, o, d, t0, t1, out, args.repeats)
-            cost = float(out["cost"].numpy().mean())
+            (t_ref, t_acc), (_, cost) = trace_times([ref, acc], o, d, t0, t1, out, args.repeats)
             st = acc.stats
             mem = st["memory_bytes"] / 2**20
             mem_nt = (st["memory_bytes"] - st["memory_breakdown"]["triangles"]) / 2**20
@@ -94,8 +97,7 @@ def main():
             print("|---|---|---|---|---|---|")
             for dens in args.uniform:
                 acc, bt = build_time(scene, "uniform_grid", args.build_repeats, density=dens)
-                t_ref = trace_time(ref, o, d, t0, t1, out, args.repeats)
-                t_acc = trace_time(acc, o, d, t0, t1, out, args.repeats)
+                (t_ref, t_acc), _ = trace_times([ref, acc], o, d, t0, t1, out, args.repeats)
                 st = acc.stats
                 tri = st.get("memory_breakdown", {}).get("triangles", 36 * scene.num_triangles)
                 dims = st.get("dims", st.get("resolution", "?"))

@@ -35,7 +35,8 @@ HeapI = wp.types.vector(length=32, dtype=wp.int32)
 HeapF = wp.types.vector(length=32, dtype=wp.float32)
 BinI = wp.types.vector(length=32, dtype=wp.int32)
 BinF = wp.types.vector(length=32, dtype=wp.float32)
-BinB = wp.types.matrix(shape=(32, 3), dtype=wp.float32)
+BinI3 = wp.types.vector(length=96, dtype=wp.int32)
+BinB3 = wp.types.matrix(shape=(96, 3), dtype=wp.float32)
 
 
 @wp.struct
@@ -135,69 +136,79 @@ def eval_binned(lb: int, nbins: int, n_start: wp.array(dtype=int), n_count: wp.a
                 n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), lists: wp.array(dtype=int),
                 tri_lo: wp.array(dtype=wp.vec3), tri_hi: wp.array(dtype=wp.vec3), cent: wp.array(dtype=wp.vec3),
                 ax_cost: wp.array(dtype=float), ax_nleft: wp.array(dtype=int), ax_bin: wp.array(dtype=int)):
-    """Thread (node, axis): bins the node's centroids, then sweeps the nbins - 1 planes.
-    Cost = nL * areaL + nR * areaR (divided by the node's area and weighted in split_nodes)."""
-    k, axis = wp.tid()
+    """Thread per node: bins the node's centroids on all three axes in one pass over its
+    primitives, then sweeps the planes between bins. A node with c primitives uses min(nbins, c)
+    bins (small nodes need no more). Cost = nL * areaL + nR * areaR (normalised in split_nodes)."""
+    k = wp.tid()
     n = lb + k
-    out = k * 3 + axis
-    ax_cost[out] = INF
-    ax_nleft[out] = 0
-    ax_bin[out] = -1
+    for a in range(3):
+        ax_cost[k * 3 + a] = INF
+        ax_nleft[k * 3 + a] = 0
+        ax_bin[k * 3 + a] = -1
     c = n_count[n]
     if c <= 1:
         return
-    clo = n_clo[n][axis]
-    scale = bin_scale(clo, n_chi[n][axis], nbins)
-    if scale == 0.0:
-        return  # all centroids on one plane: no bin split on this axis
-    cnt = BinI()
-    blo = BinB()
-    bhi = BinB()
-    for b in range(nbins):
+    nb = wp.min(nbins, wp.max(c, 2))
+    clo = n_clo[n]
+    chi = n_chi[n]
+    scale = wp.vec3(bin_scale(clo[0], chi[0], nb), bin_scale(clo[1], chi[1], nb), bin_scale(clo[2], chi[2], nb))
+    cnt = BinI3()
+    blo = BinB3()
+    bhi = BinB3()
+    for b in range(3 * nb):
         blo[b] = wp.vec3(INF, INF, INF)
         bhi[b] = wp.vec3(-INF, -INF, -INF)
     s = n_start[n]
     for p in range(s, s + c):
         prim = lists[p]
-        b = bin_of(cent[prim][axis], clo, scale, nbins)
-        cnt[b] = cnt[b] + 1
-        blo[b] = wp.min(blo[b], tri_lo[prim])
-        bhi[b] = wp.max(bhi[b], tri_hi[prim])
-    # left sweep: area and count of bins [0, b]
+        ce = cent[prim]
+        lo = tri_lo[prim]
+        hi = tri_hi[prim]
+        for a in range(3):
+            b = a * nb + bin_of(ce[a], clo[a], scale[a], nb)
+            cnt[b] = cnt[b] + 1
+            blo[b] = wp.min(blo[b], lo)
+            bhi[b] = wp.max(bhi[b], hi)
     lar = BinF()
     lcn = BinI()
-    alo = wp.vec3(INF, INF, INF)
-    ahi = wp.vec3(-INF, -INF, -INF)
-    acc = int(0)
-    for b in range(nbins - 1):
-        acc += cnt[b]
-        alo = wp.min(alo, blo[b])
-        ahi = wp.max(ahi, bhi[b])
-        lcn[b] = acc
-        if acc > 0:
-            lar[b] = half_area(alo, ahi)
-    # right sweep evaluates plane b-1 | b
-    best = INF
-    best_b = int(-1)
-    best_nl = int(0)
-    alo = wp.vec3(INF, INF, INF)
-    ahi = wp.vec3(-INF, -INF, -INF)
-    acc = int(0)
-    for i in range(nbins - 1):
-        b = nbins - 1 - i
-        acc += cnt[b]
-        alo = wp.min(alo, blo[b])
-        ahi = wp.max(ahi, bhi[b])
-        nl = lcn[b - 1]
-        if nl > 0 and acc > 0:
-            cost = lar[b - 1] * float(nl) + half_area(alo, ahi) * float(acc)
-            if cost < best:
-                best = cost
-                best_b = b - 1
-                best_nl = nl
-    ax_cost[out] = best
-    ax_nleft[out] = best_nl
-    ax_bin[out] = best_b
+    for a in range(3):
+        if scale[a] == 0.0:
+            continue  # all centroids on one plane: no bin split on this axis
+        o = a * nb
+        # left sweep: area and count of bins [0, b]
+        alo = wp.vec3(INF, INF, INF)
+        ahi = wp.vec3(-INF, -INF, -INF)
+        acc = int(0)
+        for b in range(nb - 1):
+            acc += cnt[o + b]
+            alo = wp.min(alo, blo[o + b])
+            ahi = wp.max(ahi, bhi[o + b])
+            lcn[b] = acc
+            lar[b] = 0.0
+            if acc > 0:
+                lar[b] = half_area(alo, ahi)
+        # right sweep evaluates the plane between bins b-1 and b
+        best = INF
+        best_b = int(-1)
+        best_nl = int(0)
+        alo = wp.vec3(INF, INF, INF)
+        ahi = wp.vec3(-INF, -INF, -INF)
+        acc = int(0)
+        for i in range(nb - 1):
+            b = nb - 1 - i
+            acc += cnt[o + b]
+            alo = wp.min(alo, blo[o + b])
+            ahi = wp.max(ahi, bhi[o + b])
+            nl = lcn[b - 1]
+            if nl > 0 and acc > 0:
+                cost = lar[b - 1] * float(nl) + half_area(alo, ahi) * float(acc)
+                if cost < best:
+                    best = cost
+                    best_b = b - 1
+                    best_nl = nl
+        ax_cost[k * 3 + a] = best
+        ax_nleft[k * 3 + a] = best_nl
+        ax_bin[k * 3 + a] = best_b
 
 
 @wp.kernel
@@ -235,7 +246,8 @@ def eval_sweep(lb: int, num: int, n_start: wp.array(dtype=int), n_count: wp.arra
         alo = wp.min(alo, tri_lo[prim])
         ahi = wp.max(ahi, tri_hi[prim])
         cost = half_area(alo, ahi) * float(i) + right_area[base + s + i] * float(c - i)
-        if cost < best:
+        # ties go to the more balanced split (identical boxes would otherwise peel one at a time)
+        if cost < best or (cost == best and wp.abs(2 * i - c) < wp.abs(2 * best_nl - c)):
             best = cost
             best_nl = i
     ax_cost[out] = best
@@ -267,7 +279,7 @@ def eval_median(lb: int, num: int, n_start: wp.array(dtype=int), n_count: wp.arr
     if axis != longest:
         return
     s = n_start[n]
-    nl = c / 2
+    nl = c // 2
     base = axis * num
     llo = wp.vec3(INF, INF, INF)
     lhi = wp.vec3(-INF, -INF, -INF)
@@ -314,6 +326,8 @@ def split_nodes(lb: int, level: int, max_depth: int, max_leaf: int, cost_ratio: 
             if level + 1 + depth_need(wp.max(nl, c - nl), max_leaf) > max_depth:
                 ok = False
         area = half_area(n_lo[n], n_hi[n])
+        if ok and not (best < area * float(c) * 0.99999):
+            ok = False  # both children as large as the node (identical boxes): no SAH gain, halve instead
         split_cost = 1.0 + cost_ratio * float(c)
         if ok and area > 0.0:
             split_cost = 1.0 + cost_ratio * best / area
@@ -330,7 +344,7 @@ def split_nodes(lb: int, level: int, max_depth: int, max_leaf: int, cost_ratio: 
         else:
             # fallback by index: halves in the longest centroid axis' order (any order with one list)
             rule = RULE_INDEX
-            nleft = c / 2
+            nleft = c // 2
             ext = n_chi[n] - n_clo[n]
             axis = 0
             if ext[1] > ext[axis]:
@@ -386,48 +400,88 @@ def slice_range(s: int, c: int, sl: int, nslices: int):
     return wp.vec2i(s + c * sl // nslices, s + c * (sl + 1) // nslices)
 
 
+@wp.struct
+class SideRule:
+    """Everything that decides a primitive's side in one node (see side_of)."""
+
+    rule: int
+    start: int
+    nleft: int
+    axis: int
+    clo: float
+    scale: float
+    nb: int
+    sbin: int
+
+
+@wp.func
+def side_rule(k: int, n: int, nbins: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
+              n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), s_rule: wp.array(dtype=int),
+              s_axis: wp.array(dtype=int), s_nleft: wp.array(dtype=int), s_bin: wp.array(dtype=int)) -> SideRule:
+    r = SideRule()
+    r.rule = s_rule[k]
+    r.start = n_start[n]
+    r.nleft = s_nleft[k]
+    r.axis = s_axis[k]
+    r.sbin = s_bin[k]
+    # the same bin count and scale as eval_binned, so the bins are bit-identical
+    r.nb = wp.min(nbins, wp.max(n_count[n], 2))
+    r.clo = n_clo[n][r.axis]
+    r.scale = bin_scale(r.clo, n_chi[n][r.axis], r.nb)
+    return r
+
+
+@wp.func
+def side_of(r: SideRule, p: int, prim: int, cent: wp.array(dtype=wp.vec3)) -> int:
+    """1 if the primitive in slot p (of the rule's list) goes left."""
+    if r.rule == RULE_BIN:
+        if bin_of(cent[prim][r.axis], r.clo, r.scale, r.nb) <= r.sbin:
+            return 1
+        return 0
+    if p - r.start < r.nleft:
+        return 1
+    return 0
+
+
 @wp.kernel
 def mark_sides(lb: int, num: int, nbins: int, nslices: int, n_start: wp.array(dtype=int),
                n_count: wp.array(dtype=int), n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3),
                s_rule: wp.array(dtype=int), s_axis: wp.array(dtype=int), s_nleft: wp.array(dtype=int),
                s_bin: wp.array(dtype=int), lists: wp.array(dtype=int), cent: wp.array(dtype=wp.vec3),
                side: wp.array(dtype=int)):
-    """Thread (node, slice): side[prim] = 1 for primitives going left."""
+    """Thread (node, slice), three lists: side[prim] from the rule on its list (the split axis'
+    list for index rules), so that all three lists partition the same way."""
     t = wp.tid()
     k = t // nslices
     sl = t - k * nslices
-    rule = s_rule[k]
-    if rule == RULE_LEAF:
+    if s_rule[k] == RULE_LEAF:
         return
     n = lb + k
-    s = n_start[n]
-    r = slice_range(s, n_count[n], sl, nslices)
-    axis = s_axis[k]
-    if rule == RULE_BIN:
-        clo = n_clo[n][axis]
-        scale = bin_scale(clo, n_chi[n][axis], nbins)
-        sb = s_bin[k]
-        for p in range(r[0], r[1]):
-            prim = lists[p]
-            if bin_of(cent[prim][axis], clo, scale, nbins) <= sb:
-                side[prim] = 1
-            else:
-                side[prim] = 0
-    else:
-        nl = s_nleft[k]
-        base = axis * num
-        for p in range(r[0], r[1]):
-            prim = lists[base + p]
-            if p - s < nl:
-                side[prim] = 1
-            else:
-                side[prim] = 0
+    r = side_rule(k, n, nbins, n_start, n_count, n_clo, n_chi, s_rule, s_axis, s_nleft, s_bin)
+    rg = slice_range(r.start, n_count[n], sl, nslices)
+    base = 0
+    if r.rule == RULE_INDEX:
+        base = r.axis * num
+    for p in range(rg[0], rg[1]):
+        prim = lists[base + p]
+        side[prim] = side_of(r, p, prim, cent)
+
+
+@wp.func
+def side_at(inline_side: int, r: SideRule, p: int, prim: int, cent: wp.array(dtype=wp.vec3),
+            side: wp.array(dtype=int)) -> int:
+    # one list: the rule applies to the slot directly; three lists: mark_sides stored it per prim
+    if inline_side != 0:
+        return side_of(r, p, prim, cent)
+    return side[prim]
 
 
 @wp.kernel
-def count_left(lb: int, base: int, nslices: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
-               s_rule: wp.array(dtype=int), lists: wp.array(dtype=int), side: wp.array(dtype=int),
-               slice_left: wp.array(dtype=int)):
+def count_left(lb: int, base: int, nbins: int, nslices: int, inline_side: int, n_start: wp.array(dtype=int),
+               n_count: wp.array(dtype=int), n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3),
+               s_rule: wp.array(dtype=int), s_axis: wp.array(dtype=int), s_nleft: wp.array(dtype=int),
+               s_bin: wp.array(dtype=int), lists: wp.array(dtype=int), cent: wp.array(dtype=wp.vec3),
+               side: wp.array(dtype=int), slice_left: wp.array(dtype=int)):
     t = wp.tid()
     k = t // nslices
     sl = t - k * nslices
@@ -435,44 +489,50 @@ def count_left(lb: int, base: int, nslices: int, n_start: wp.array(dtype=int), n
     if s_rule[k] == RULE_LEAF:
         return
     n = lb + k
-    r = slice_range(n_start[n], n_count[n], sl, nslices)
+    r = side_rule(k, n, nbins, n_start, n_count, n_clo, n_chi, s_rule, s_axis, s_nleft, s_bin)
+    rg = slice_range(r.start, n_count[n], sl, nslices)
     acc = int(0)
-    for p in range(r[0], r[1]):
-        acc += side[lists[base + p]]
+    for p in range(rg[0], rg[1]):
+        acc += side_at(inline_side, r, p, lists[base + p], cent, side)
     slice_left[t] = acc
 
 
 @wp.kernel
-def scatter_sides(lb: int, base: int, nslices: int, update_bounds: int, n_start: wp.array(dtype=int),
-                  n_count: wp.array(dtype=int), n_child: wp.array(dtype=int), s_rule: wp.array(dtype=int),
-                  s_nleft: wp.array(dtype=int), slice_off: wp.array(dtype=int), lists: wp.array(dtype=int),
-                  side: wp.array(dtype=int), tmp: wp.array(dtype=int), tri_lo: wp.array(dtype=wp.vec3),
+def scatter_sides(lb: int, base: int, nbins: int, nslices: int, inline_side: int, update_bounds: int,
+                  n_start: wp.array(dtype=int), n_count: wp.array(dtype=int), n_child: wp.array(dtype=int),
+                  s_rule: wp.array(dtype=int), s_axis: wp.array(dtype=int), s_nleft: wp.array(dtype=int),
+                  s_bin: wp.array(dtype=int), slice_off: wp.array(dtype=int), lists: wp.array(dtype=int),
+                  side: wp.array(dtype=int), out: wp.array(dtype=int), tri_lo: wp.array(dtype=wp.vec3),
                   tri_hi: wp.array(dtype=wp.vec3), cent: wp.array(dtype=wp.vec3), n_lo: wp.array(dtype=wp.vec3),
                   n_hi: wp.array(dtype=wp.vec3), n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3)):
-    """Thread (node, slice): the stable partition. A slice's left rank starts at its exclusive
-    scan offset within the node (slice_off, 0 with one slice); the children's bounds accumulate."""
+    """Thread (node, slice): the stable partition from lists into out (the lists ping-pong between
+    levels; a leaf's slots stay in the buffer of its level). A slice's left rank starts at its
+    exclusive scan offset within the node (slice_off; 0 with one slice); the children's bounds
+    accumulate.
+    (Reads n_clo/n_chi of the parent only, writes those of the children.)"""
     t = wp.tid()
     k = t // nslices
     sl = t - k * nslices
     if s_rule[k] == RULE_LEAF:
         return
     n = lb + k
-    s = n_start[n]
-    r = slice_range(s, n_count[n], sl, nslices)
-    nl = s_nleft[k]
+    r = side_rule(k, n, nbins, n_start, n_count, n_clo, n_chi, s_rule, s_axis, s_nleft, s_bin)
+    s = r.start
+    rg = slice_range(s, n_count[n], sl, nslices)
+    nl = r.nleft
     lrank = int(0)
     if nslices > 1:
         lrank = slice_off[t] - slice_off[k * nslices]
-    rrank = (r[0] - s) - lrank
+    rrank = (rg[0] - s) - lrank
     left = n_child[n]
-    for p in range(r[0], r[1]):
+    for p in range(rg[0], rg[1]):
         prim = lists[base + p]
         m = left
-        if side[prim] != 0:
-            tmp[s + lrank] = prim
+        if side_at(inline_side, r, p, prim, cent, side) != 0:
+            out[base + s + lrank] = prim
             lrank += 1
         else:
-            tmp[s + nl + rrank] = prim
+            out[base + s + nl + rrank] = prim
             rrank += 1
             m = left + 1
         if update_bounds != 0:
@@ -480,20 +540,6 @@ def scatter_sides(lb: int, base: int, nslices: int, update_bounds: int, n_start:
             wp.atomic_max(n_hi, m, tri_hi[prim])
             wp.atomic_min(n_clo, m, cent[prim])
             wp.atomic_max(n_chi, m, cent[prim])
-
-
-@wp.kernel
-def copy_back(lb: int, base: int, nslices: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
-              s_rule: wp.array(dtype=int), tmp: wp.array(dtype=int), lists: wp.array(dtype=int)):
-    t = wp.tid()
-    k = t // nslices
-    sl = t - k * nslices
-    if s_rule[k] == RULE_LEAF:
-        return
-    n = lb + k
-    r = slice_range(n_start[n], n_count[n], sl, nslices)
-    for p in range(r[0], r[1]):
-        lists[base + p] = tmp[p]
 
 
 # ---------------------------------------------------------------- depth-first reorder
@@ -521,10 +567,13 @@ def dfs_offsets(lb: int, n_child: wp.array(dtype=int), size: wp.array(dtype=int)
 
 
 @wp.kernel
-def emit_nodes(n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3), n_start: wp.array(dtype=int),
-               n_count: wp.array(dtype=int), n_child: wp.array(dtype=int), size: wp.array(dtype=int),
-               dfs: wp.array(dtype=int), nodes: wp.array(dtype=BvhNode)):
-    n = wp.tid()
+def emit_nodes(lb: int, n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3),
+               n_start: wp.array(dtype=int), n_count: wp.array(dtype=int), n_child: wp.array(dtype=int),
+               size: wp.array(dtype=int), dfs: wp.array(dtype=int), level_list: wp.array(dtype=int),
+               nodes: wp.array(dtype=BvhNode), order: wp.array(dtype=int)):
+    """One level: the node goes to its depth-first slot; a leaf's primitives are copied from the
+    list buffer of its level into the final order."""
+    n = lb + wp.tid()
     d = dfs[n]
     node = BvhNode()
     node.lo = n_lo[n]
@@ -534,6 +583,8 @@ def emit_nodes(n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3), n_s
     if c < 0:
         node.first = n_start[n]
         node.count = n_count[n]
+        for j in range(node.first, node.first + node.count):
+            order[j] = level_list[j]
     else:
         node.first = dfs[c + 1]
         node.count = 0

@@ -8,6 +8,9 @@ of 8^k consecutive words at target)."""
 
 import warp as wp
 
+# build and traversal only: no adjoints (halves the compile time of this module)
+wp.set_module_options({"enable_backward": False})
+
 from .geometry import Hit, Ray, Triangles, empty_hit, make_ray, ray_box, ray_valid, test_prim, triangle_box_overlap
 
 # relative widening of triangle bbox index ranges (in units of the target cell width): the exact
@@ -36,6 +39,9 @@ class IrregularGrid:
     cell_lo: wp.array(dtype=wp.vec4i)  # lo.xyz, first ref
     cell_hi: wp.array(dtype=wp.vec4i)  # hi.xyz (expanded box), end ref
     refs: wp.array(dtype=int)
+    # compact encoding (§2.8): 16 bytes per cell, lo/hi as uint16 pairs, end = next cell's first
+    compact: int
+    cells: wp.array(dtype=wp.vec4i)
     max_steps: int
 
 
@@ -178,6 +184,36 @@ def k_top_emit(verts: wp.array(dtype=wp.vec3), bmin: wp.vec3, top_scale: wp.vec3
                 o += 1
 
 
+@wp.func
+def grid_resolution(ext: wp.vec3, density: float, n: int) -> wp.vec3:
+    """Cleary's formula, dims = ext * cbrt(density*n/vol), with thin axes pinned to 1 and the count
+    spread over the others (a flat or linear cell would otherwise get an absurd resolution)."""
+    active = wp.vec3i(1, 1, 1)
+    res = wp.vec3(1.0, 1.0, 1.0)
+    for it in range(3):
+        prod = float(1.0)
+        k = int(0)
+        for a in range(3):
+            if active[a] != 0:
+                prod = prod * ext[a]
+                k += 1
+        if k == 0:
+            break
+        r = wp.pow(density * float(n) / prod, 1.0 / float(k))
+        again = False
+        for a in range(3):
+            if active[a] != 0:
+                if ext[a] * r < 1.0:
+                    active[a] = 0
+                    res[a] = 1.0
+                    again = True
+                else:
+                    res[a] = ext[a] * r
+        if not again:
+            break
+    return res
+
+
 @wp.kernel
 def k_top_depth(cell_ext: wp.vec3, second_density: float, max_shift: int, cell_count: wp.array(dtype=int),
                 depth: wp.array(dtype=int), max_depth: wp.array(dtype=int)):
@@ -185,11 +221,10 @@ def k_top_depth(cell_ext: wp.vec3, second_density: float, max_shift: int, cell_c
     n = cell_count[c]
     d = int(0)
     if n > 0:
-        vol = cell_ext[0] * cell_ext[1] * cell_ext[2]
-        r = wp.pow(second_density * float(n) / vol, 1.0 / 3.0)
+        res = grid_resolution(cell_ext, second_density, n)
         m = int(1)
         for k in range(3):
-            s = wp.floor(cell_ext[k] * r)
+            s = wp.floor(res[k])
             if s > float(m):
                 if s > 1.0e9:
                     m = 1000000000
@@ -274,6 +309,14 @@ def k_classify(verts: wp.array(dtype=wp.vec3), info: GridInfo, ref_prim: wp.arra
             upper[k] = 0
         if tl[k] > mid + eps:
             lower[k] = 0
+    # one candidate child: the triangle overlaps the parent (exact test at the level above) and its
+    # bbox meets only that child, so it overlaps the child; no SAT needed
+    ncand = (upper[0] + lower[0]) * (upper[1] + lower[1]) * (upper[2] + lower[2])
+    if ncand == 1:
+        j1 = upper[0] + 2 * upper[1] + 4 * upper[2]
+        mask[i] = 1 << j1
+        nchild[i] = 1
+        return
     m = int(0)
     n = int(0)
     for j in range(8):
@@ -378,18 +421,23 @@ def k_ref_keys(kept_cell: wp.array(dtype=int), cid: wp.array(dtype=int), keys: w
 
 
 @wp.kernel
-def k_ref_ranges(keys: wp.array(dtype=int), n: int, cell_lo: wp.array(dtype=wp.vec4i),
-                 cell_hi: wp.array(dtype=wp.vec4i)):
+def k_ref_counts(keys: wp.array(dtype=int), counts: wp.array(dtype=int)):
     i = wp.tid()
-    c = keys[i]
-    if i == 0 or keys[i - 1] != c:
-        v = cell_lo[c]
-        v[3] = i
-        cell_lo[c] = v
-    if i == n - 1 or keys[i + 1] != c:
-        v = cell_hi[c]
-        v[3] = i + 1
-        cell_hi[c] = v
+    wp.atomic_add(counts, keys[i], 1)
+
+
+@wp.kernel
+def k_ref_ranges(first: wp.array(dtype=int), counts: wp.array(dtype=int), cell_lo: wp.array(dtype=wp.vec4i),
+                 cell_hi: wp.array(dtype=wp.vec4i)):
+    # refs are sorted by cell, so ranges are the scan of the counts (empty cells included: the
+    # ranges stay contiguous, which the compact encoding relies on)
+    c = wp.tid()
+    v = cell_lo[c]
+    v[3] = first[c]
+    cell_lo[c] = v
+    u = cell_hi[c]
+    u[3] = first[c] + counts[c]
+    cell_hi[c] = u
 
 
 @wp.kernel
@@ -591,13 +639,14 @@ def k_collapse(voxel_map: wp.array(dtype=int), depth: wp.array(dtype=int), start
 
 
 @wp.kernel
-def k_node_sizes(voxel_map: wp.array(dtype=int), depth: wp.array(dtype=int), start: int, sizes: wp.array(dtype=int)):
+def k_node_sizes(voxel_map: wp.array(dtype=int), depth: wp.array(dtype=int), start: int, max_span: int,
+                 sizes: wp.array(dtype=int)):
     c = wp.tid()
     i = start + c
     if span_of(voxel_map[i]) == 0:
         sizes[c] = 0
     else:
-        d = wp.min(depth[i], 3)
+        d = wp.min(depth[i], max_span)
         sizes[c] = 1 << (3 * d)
 
 
@@ -611,28 +660,29 @@ def k_node_offsets(voxel_map: wp.array(dtype=int), start: int, base: int, scanne
 
 
 @wp.func
-def flat_word(voxel_map: wp.array(dtype=int), depth: wp.array(dtype=int), node_off: wp.array(dtype=int), i: int) -> int:
+def flat_word(voxel_map: wp.array(dtype=int), depth: wp.array(dtype=int), node_off: wp.array(dtype=int), i: int,
+              max_span: int) -> int:
     w = voxel_map[i]
     if span_of(w) == 0:
         return w
-    return (node_off[i] << 2) | wp.min(depth[i], 3)
+    return (node_off[i] << 2) | wp.min(depth[i], max_span)
 
 
 @wp.kernel
 def k_flat_top(voxel_map: wp.array(dtype=int), depth: wp.array(dtype=int), node_off: wp.array(dtype=int),
-               out_map: wp.array(dtype=int)):
+               max_span: int, out_map: wp.array(dtype=int)):
     i = wp.tid()
-    out_map[i] = flat_word(voxel_map, depth, node_off, i)
+    out_map[i] = flat_word(voxel_map, depth, node_off, i, max_span)
 
 
 @wp.kernel
 def k_flat_fill(voxel_map: wp.array(dtype=int), depth: wp.array(dtype=int), node_off: wp.array(dtype=int),
-                start: int, out_map: wp.array(dtype=int)):
+                start: int, max_span: int, out_map: wp.array(dtype=int)):
     c, slot = wp.tid()
     i = start + c
     if span_of(voxel_map[i]) == 0:
         return
-    d = wp.min(depth[i], 3)
+    d = wp.min(depth[i], max_span)
     if slot >= (1 << (3 * d)):
         return
     cur = i
@@ -647,7 +697,7 @@ def k_flat_fill(voxel_map: wp.array(dtype=int), depth: wp.array(dtype=int), node
         w = voxel_map[cur]
         if span_of(w) != 0:  # shallower branches replicate their leaf into every slot they cover
             cur = target_of(w) + digit
-    out_map[node_off[i] + x + ((y + (z << d)) << d)] = flat_word(voxel_map, depth, node_off, cur)
+    out_map[node_off[i] + x + ((y + (z << d)) << d)] = flat_word(voxel_map, depth, node_off, cur, max_span)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -769,6 +819,30 @@ def k_expand_axis(info: GridInfo, voxel_map: wp.array(dtype=int), cell_lo: wp.ar
 
 
 @wp.kernel
+def k_compress(cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.vec4i), cells: wp.array(dtype=wp.vec4i)):
+    c = wp.tid()
+    l4 = cell_lo[c]
+    h4 = cell_hi[c]
+    cells[c] = wp.vec4i(l4[0] | (l4[1] << 16), l4[2] | (h4[0] << 16), h4[1] | (h4[2] << 16), l4[3])
+    if c == cell_lo.shape[0] - 1:
+        cells[c + 1] = wp.vec4i(0, 0, 0, h4[3])
+
+
+@wp.func
+def load_cell(grid: IrregularGrid, c: int):
+    """(lo, hi, first, end) of a cell in either encoding."""
+    if grid.compact != 0:
+        w = grid.cells[c]
+        end = grid.cells[c + 1][3]
+        lo = wp.vec3i(w[0] & 65535, (w[0] >> 16) & 65535, w[1] & 65535)
+        hi = wp.vec3i((w[1] >> 16) & 65535, w[2] & 65535, (w[2] >> 16) & 65535)
+        return lo, hi, w[3], end
+    l4 = grid.cell_lo[c]
+    h4 = grid.cell_hi[c]
+    return xyz(l4), xyz(h4), l4[3], h4[3]
+
+
+@wp.kernel
 def k_tri_boxes(verts: wp.array(dtype=wp.vec3), tri_lo: wp.array(dtype=wp.vec3), tri_hi: wp.array(dtype=wp.vec3)):
     p = wp.tid()
     lo, hi = tri_bounds(verts, p)
@@ -810,8 +884,7 @@ def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float
     while steps < grid.max_steps:
         steps += 1
         c = lookup(grid.voxel_map, info, v)
-        l4 = grid.cell_lo[c]
-        h4 = grid.cell_hi[c]
+        l4, h4, first, end = load_cell(grid, c)
         # exit through the (expanded) box, on integer planes
         tp = wp.vec3(0.0, 0.0, 0.0)
         for k in range(3):
@@ -820,7 +893,7 @@ def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float
                 far = h4[k]
             tp[k] = (cell_plane(info, k, far) - ray.o[k]) * ray.inv_d[k]
         tx = wp.min(wp.min(tp[0], tp[1]), tp[2])
-        for i in range(l4[3], h4[3]):
+        for i in range(first, end):
             best = test_prim(grid.tris, ray, grid.refs[i], tmin, best)
             if any_hit != 0 and best.prim >= 0:
                 best.cost += steps

@@ -183,6 +183,13 @@ def bin_events(
 
 
 @wp.func
+def event_margin(ext: float, lo: float, hi: float) -> float:
+    # larger than the split's quantisation (<= 3 ulp of |plane|), so it cannot undo the margin
+    mag = wp.max(wp.abs(lo), wp.abs(hi))
+    return wp.max(EVENT_MARGIN * ext, mag * 1.0e-6)
+
+
+@wp.func
 def sah_cost(ext: wp.vec3, k: int, left: float, inv_area: float, nl: int, nr: int, c_isect: float, empty_bonus: float):
     el = ext
     el[k] = left
@@ -215,10 +222,13 @@ def choose_split(
     empty_cut: float,
     min_volume: float,
     vol_eps: float,
+    min_width: float,
     axis_out: wp.array(dtype=int),
     words_f: wp.array(dtype=float),
 ):
-    """Leaf or split: empty-space cut first, else the best SAH candidate if it beats the leaf cost."""
+    """Leaf or split: empty-space cut first, else the best SAH candidate if it beats the leaf cost.
+    No child is thinner than min_width: a slab that a ray crosses in less than a rounding step of t
+    would be skipped by kd-restart (the plane's t equals t_near)."""
     i = wp.tid()
     axis_out[i] = -1
     words_f[2 * i] = 0.0
@@ -239,16 +249,16 @@ def choose_split(
     best_frac = empty_cut
     for k in range(3):
         if ext[k] > 0.0:
-            margin = EVENT_MARGIN * ext[k]
+            margin = event_margin(ext[k], lo[k], hi[k])
             fl = (tl[k] - lo[k]) / ext[k]
             s = tl[k] - margin
-            if fl >= best_frac and s > lo[k] and s < hi[k]:
+            if fl >= best_frac and s > lo[k] + min_width and s < hi[k] - min_width:
                 best_frac = fl
                 best_axis = k
                 best_split = s
             fr = (hi[k] - th[k]) / ext[k]
             s = th[k] + margin
-            if fr >= best_frac and s > lo[k] and s < hi[k]:
+            if fr >= best_frac and s > lo[k] + min_width and s < hi[k] - min_width:
                 best_frac = fr
                 best_axis = k
                 best_split = s
@@ -272,7 +282,7 @@ def choose_split(
                     below_max += bins[base + (k * nb + j - 1) * 2 + 1]
                     left = ext[k] * float(j) / float(nb)
                     cost = sah_cost(ext, k, left, inv_area, nl, c - below_max, c_isect, empty_bonus)
-                    if cost < best_cost:
+                    if cost < best_cost and left > min_width and ext[k] - left > min_width:
                         best_cost = cost
                         best_axis = k
                         best_split = lo[k] + left
@@ -280,13 +290,13 @@ def choose_split(
         start = nd_start[i]
         for k in range(3):
             if ext[k] > 0.0:
-                margin = EVENT_MARGIN * ext[k]
+                margin = event_margin(ext[k], lo[k], hi[k])
                 for e in range(2 * c):
                     r = start + e // 2
                     s = ref_lo[r][k] - margin
                     if e % 2 == 1:
                         s = ref_hi[r][k] + margin
-                    if s > lo[k] and s < hi[k]:
+                    if s > lo[k] + min_width and s < hi[k] - min_width:
                         nl = int(0)
                         nr = int(0)
                         for q in range(start, start + c):
@@ -506,9 +516,9 @@ def kdtree_stack(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) ->
     if not (tn <= tf):
         return best
     best.t = tmax
-    st_node = wp.zeros(shape=STACK_SIZE, dtype=int)
-    st_tn = wp.zeros(shape=STACK_SIZE, dtype=float)
-    st_tf = wp.zeros(shape=STACK_SIZE, dtype=float)
+    st_node = wp.empty(shape=STACK_SIZE, dtype=int)
+    st_tn = wp.empty(shape=STACK_SIZE, dtype=float)
+    st_tf = wp.empty(shape=STACK_SIZE, dtype=float)
     sp = int(0)
     node = int(0)
     cost = int(0)
@@ -578,7 +588,7 @@ def kdtree_restart(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) 
     while steps < MAX_STEPS:
         node = restart
         tf = t_end
-        push_down = True
+        push_down = bool(True)
         # descend to the leaf that holds t_near
         while steps < MAX_STEPS:
             steps += 1

@@ -8,7 +8,7 @@ leaf_offsets (L + 1 ints, CSR) give each leaf's range in refs (primitive ids, as
 
 import warp as wp
 
-from .geometry import Hit, Ray, Triangles, empty_hit, make_ray, ray_box, ray_valid, test_prim, triangle_box_overlap
+from .geometry import Hit, Ray, Triangles, empty_hit, intersect_triangle, make_ray, ray_box, ray_valid, triangle_box_overlap
 
 # bbox -> cell range padding, in cell units: a triangle touching a cell plane goes to both sides,
 # so the rounding of the range never drops a cell that the traversal may put the hit point in
@@ -185,6 +185,12 @@ def emit_top_pairs(
 
 
 @wp.kernel
+def sum_counts(counts: wp.array(dtype=int), total: wp.array(dtype=wp.float64)):
+    """Overflow guard: the int32 scan would wrap silently, a float64 sum does not."""
+    wp.atomic_add(total, 0, wp.float64(counts[wp.tid()]))
+
+
+@wp.kernel
 def csr_from_sorted(keys: wp.array(dtype=int), n: int, num_bins: int, offsets: wp.array(dtype=int)):
     """Sorted keys -> offsets[k] = first index with key >= k (num_bins + 1 entries): each thread
     fills the gap of bins that start at its position; no atomics, deterministic."""
@@ -230,7 +236,7 @@ def top_coords(cell: int, dims: wp.vec3i) -> wp.vec3i:
 
 
 @wp.func
-def leaf_pairs(
+def leaf_candidates(
     verts: wp.array(dtype=wp.vec3),
     org: wp.vec3,
     cell_size: wp.vec3,
@@ -238,14 +244,9 @@ def leaf_pairs(
     top_cells: wp.array(dtype=wp.vec2i),
     cell: int,
     prim: int,
-    exact: int,
-    keys: wp.array(dtype=int),
-    vals: wp.array(dtype=int),
-    out: int,
-    emit: int,
-) -> int:
-    """Counts (emit == 0) or writes at out (emit == 1) the (leaf, prim) pairs of one top-level pair;
-    count and emit run the same code, so they always agree."""
+):
+    """Leaf range [lo, hi] of one top-level pair from the triangle bbox, with the top cell's
+    record, lower corner and leaf size (count and emit share it, so they always agree)."""
     tc = top_cells[cell]
     r = unpack_res(tc[1])
     top_lo, top_hi = cell_box(org, cell_size, top_coords(cell, dims))
@@ -253,24 +254,7 @@ def leaf_pairs(
     inv = wp.vec3(1.0 / ls[0], 1.0 / ls[1], 1.0 / ls[2])
     bmin, bmax = tri_bounds(verts, prim)
     lo, hi = cell_range(bmin, bmax, top_lo, inv, r)
-    v0 = verts[3 * prim]
-    v1 = verts[3 * prim + 1]
-    v2 = verts[3 * prim + 2]
-    n = int(0)
-    for z in range(lo[2], hi[2] + 1):
-        for y in range(lo[1], hi[1] + 1):
-            for x in range(lo[0], hi[0] + 1):
-                lc = wp.vec3i(x, y, z)
-                keep = True
-                if exact != 0:
-                    llo, lhi = cell_box(top_lo, ls, lc)
-                    keep = triangle_box_overlap(v0, v1, v2, llo, lhi)
-                if keep:
-                    if emit != 0:
-                        keys[out + n] = tc[0] + x + r[0] * (y + r[1] * z)
-                        vals[out + n] = prim
-                    n += 1
-    return n
+    return tc, r, top_lo, ls, lo, hi
 
 
 @wp.kernel
@@ -282,11 +266,16 @@ def count_leaf_pairs(
     top_cells: wp.array(dtype=wp.vec2i),
     top_keys: wp.array(dtype=int),
     top_vals: wp.array(dtype=int),
-    exact: int,
     counts: wp.array(dtype=int),
 ):
     j = wp.tid()
-    counts[j] = leaf_pairs(verts, org, cell_size, dims, top_cells, top_keys[j], top_vals[j], exact, counts, counts, 0, 0)
+    tc, r, top_lo, ls, lo, hi = leaf_candidates(verts, org, cell_size, dims, top_cells, top_keys[j], top_vals[j])
+    counts[j] = (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1) * (hi[2] - lo[2] + 1)
+
+
+@wp.func
+def point_in_box(p: wp.vec3, lo: wp.vec3, hi: wp.vec3) -> bool:
+    return p[0] >= lo[0] and p[1] >= lo[1] and p[2] >= lo[2] and p[0] <= hi[0] and p[1] <= hi[1] and p[2] <= hi[2]
 
 
 @wp.kernel
@@ -299,125 +288,229 @@ def emit_leaf_pairs(
     top_keys: wp.array(dtype=int),
     top_vals: wp.array(dtype=int),
     exact: int,
+    num_leaves: int,
     offsets: wp.array(dtype=int),
     keys: wp.array(dtype=int),
     vals: wp.array(dtype=int),
 ):
+    """Writes every bbox candidate of one top-level pair; with the exact test a candidate whose
+    triangle misses the leaf box gets key num_leaves, which sorts it behind every real leaf (so the
+    SAT runs once per candidate and the count pass stays bbox-only)."""
     j = wp.tid()
-    leaf_pairs(verts, org, cell_size, dims, top_cells, top_keys[j], top_vals[j], exact, keys, vals, offsets[j], 1)
+    prim = top_vals[j]
+    tc, r, top_lo, ls, lo, hi = leaf_candidates(verts, org, cell_size, dims, top_cells, top_keys[j], prim)
+    v0 = verts[3 * prim]
+    v1 = verts[3 * prim + 1]
+    v2 = verts[3 * prim + 2]
+    o = offsets[j]
+    for z in range(lo[2], hi[2] + 1):
+        for y in range(lo[1], hi[1] + 1):
+            for x in range(lo[0], hi[0] + 1):
+                key = tc[0] + x + r[0] * (y + r[1] * z)
+                if exact != 0:
+                    llo, lhi = cell_box(top_lo, ls, wp.vec3i(x, y, z))
+                    # a vertex in the (closed) leaf box proves the overlap: the SAT runs only
+                    # for the rest (most candidates of small triangles contain a vertex)
+                    if not (point_in_box(v0, llo, lhi) or point_in_box(v1, llo, lhi) or point_in_box(v2, llo, lhi)):
+                        if not triangle_box_overlap(v0, v1, v2, llo, lhi):
+                            key = num_leaves
+                keys[o] = key
+                vals[o] = prim
+                o += 1
 
 
 # ---------------------------------------------------------------- traversal
 
 
 @wp.func
-def step_dir(inv_d: float) -> int:
-    # from the sign of the reciprocal, never of d: -0.0 has a +BIG_INV reciprocal and steps +1
-    if inv_d > 0.0:
-        return 1
-    return -1
-
-
-@wp.func
-def argmin3(v: wp.vec3) -> int:
-    if v[0] <= v[1] and v[0] <= v[2]:
-        return 0
-    if v[1] <= v[2]:
-        return 1
-    return 2
-
-
-@wp.func
-def dda_start(ray: Ray, t: float, org: wp.vec3, size: wp.vec3, res: wp.vec3i):
-    """Cell containing the ray point at t (clamped into the grid), step directions and the t of
-    the next plane per axis (recomputed from the integer cell index, so errors do not accumulate)."""
-    p = ray.o + ray.d * t
-    c = wp.vec3i(0, 0, 0)
-    s = wp.vec3i(0, 0, 0)
-    tn = wp.vec3(0.0, 0.0, 0.0)
-    for a in range(3):
-        x = wp.clamp(wp.floor((p[a] - org[a]) / size[a]), 0.0, float(res[a] - 1))
-        c[a] = int(x)
-        s[a] = step_dir(ray.inv_d[a])
-        nxt = c[a]
-        if s[a] > 0:
-            nxt = c[a] + 1
-        tn[a] = (cell_plane(org[a], size[a], nxt) - ray.o[a]) * ray.inv_d[a]
-    return c, s, tn
-
-
-@wp.func
-def traverse_leaves(
-    h: TwoLevelGridHandle, ray: Ray, tmin: float, best: Hit, tc: wp.vec2i, top: wp.vec3i, t_enter: float, t_exit: float, any_hit: int
-) -> Hit:
-    """Inner DDA over the leaves of one top cell on [t_enter, t_exit]; returns once the best hit
-    lies before the current leaf's exit (deferred acceptance: a hit past the exit is kept but the
-    walk goes on, since a nearer one may sit in a later leaf)."""
-    out = best
-    r = unpack_res(tc[1])
-    top_lo, top_hi = cell_box(h.org, h.cell_size, top)
-    ls = leaf_size(h.cell_size, r)
-    c, s, tn = dda_start(ray, t_enter, top_lo, ls, r)
-    cap = r[0] + r[1] + r[2] + 3
-    for _it in range(cap):
-        out.cost += 1
-        a = argmin3(tn)
-        le = wp.min(tn[a], t_exit)
-        leaf = tc[0] + c[0] + r[0] * (c[1] + r[1] * c[2])
-        for j in range(h.leaf_offsets[leaf], h.leaf_offsets[leaf + 1]):
-            out = test_prim(h.tris, ray, h.refs[j], tmin, out)
-            if any_hit != 0 and out.prim >= 0:
-                return out
-        if out.t <= le or le >= t_exit:
-            return out
-        c[a] = c[a] + s[a]
-        if c[a] < 0 or c[a] >= r[a]:
-            return out
-        nxt = c[a]
-        if s[a] > 0:
-            nxt = c[a] + 1
-        tn[a] = (cell_plane(top_lo[a], ls[a], nxt) - ray.o[a]) * ray.inv_d[a]
-    return out
+def cell_index(org: float, inv_size: float, res: int, x: float) -> int:
+    """Cell of coordinate x on one axis, clamped into [0, res) (clamped as a float: no NaN/inf casts)."""
+    return int(wp.clamp(wp.floor((x - org) * inv_size), 0.0, float(res - 1)))
 
 
 @wp.func
 def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
+    """Outer 3D-DDA over top cells; in a non-empty top cell, an inner 3D-DDA over its leaves on the
+    top cell's [t_enter, t_exit]. A hit is never thrown away, but the walk stops only once the best
+    hit lies before the current leaf's exit (deferred acceptance: a nearer hit can sit in a later
+    leaf when a triangle crosses the boundary). Per-axis state is kept in scalars and the
+    next-plane t is recomputed from integer plane indices, so rounding never accumulates. Step
+    directions come from the sign of inv_d (a -0.0 component has inv_d = +BIG_INV)."""
     best = empty_hit()
     if not ray_valid(ray) or not (tmin <= tmax):
         return best
-    best.t = tmax
-    grid_hi = wp.vec3(
-        cell_plane(h.org[0], h.cell_size[0], h.dims[0]),
-        cell_plane(h.org[1], h.cell_size[1], h.dims[1]),
-        cell_plane(h.org[2], h.cell_size[2], h.dims[2]),
-    )
-    seg = ray_box(ray, h.org, grid_hi, tmin, tmax)
-    t_enter = seg[0]
-    t1 = seg[1]
-    if t_enter <= t1:
-        c, s, tn = dda_start(ray, t_enter, h.org, h.cell_size, h.dims)
-        cap = h.dims[0] + h.dims[1] + h.dims[2] + 3
-        for _it in range(cap):
-            best.cost += 1
-            a = argmin3(tn)
-            t_exit = wp.min(tn[a], t1)
-            tc = h.top_cells[c[0] + h.dims[0] * (c[1] + h.dims[1] * c[2])]
-            if tc[1] != 0:
-                best = traverse_leaves(h, ray, tmin, best, tc, c, t_enter, t_exit, any_hit)
-                if any_hit != 0 and best.prim >= 0:
-                    return best
-            if best.t <= t_exit or t_exit >= t1:
+    org = h.org
+    cs = h.cell_size
+    dx = h.dims[0]
+    dy = h.dims[1]
+    dz = h.dims[2]
+    ghi = wp.vec3(cell_plane(org[0], cs[0], dx), cell_plane(org[1], cs[1], dy), cell_plane(org[2], cs[2], dz))
+    span = ray_box(ray, org, ghi, tmin, tmax)
+    if not (span[0] <= span[1]):
+        return best
+    t1 = span[1]
+    ox = ray.o[0]
+    oy = ray.o[1]
+    oz = ray.o[2]
+    vx = ray.inv_d[0]
+    vy = ray.inv_d[1]
+    vz = ray.inv_d[2]
+    icx = 1.0 / cs[0]
+    icy = 1.0 / cs[1]
+    icz = 1.0 / cs[2]
+    p = ray.o + span[0] * ray.d
+    ix = cell_index(org[0], icx, dx, p[0])
+    iy = cell_index(org[1], icy, dy, p[1])
+    iz = cell_index(org[2], icz, dz, p[2])
+    sx = int(1)
+    nx = ix + 1  # index of the plane the ray leaves the current cell through
+    if vx < 0.0:
+        sx = -1
+        nx = ix
+    sy = int(1)
+    ny = iy + 1
+    if vy < 0.0:
+        sy = -1
+        ny = iy
+    sz = int(1)
+    nz = iz + 1
+    if vz < 0.0:
+        sz = -1
+        nz = iz
+    tnx = (cell_plane(org[0], cs[0], nx) - ox) * vx
+    tny = (cell_plane(org[1], cs[1], ny) - oy) * vy
+    tnz = (cell_plane(org[2], cs[2], nz) - oz) * vz
+    c = (iz * dy + iy) * dx + ix
+
+    best_t = tmax  # search bound; a hit shortens it
+    best_p = int(-1)
+    best_u = float(0.0)
+    best_v = float(0.0)
+    cost = int(0)
+    tris = h.tris
+    refs = h.refs
+    offs = h.leaf_offsets
+    top_cells = h.top_cells
+    t_enter = span[0]
+    done = bool(False)
+    steps = int(0)
+    max_steps = dx + dy + dz + 3
+    while steps < max_steps:
+        steps += 1
+        cost += 1
+        t_exit = wp.min(wp.min(tnx, tny), wp.min(tnz, t1))
+        tc = top_cells[c]
+        if tc[1] != 0:
+            rx = tc[1] & 255
+            ry = (tc[1] >> 8) & 255
+            rz = (tc[1] >> 16) & 255
+            tlo, thi = cell_box(org, cs, wp.vec3i(ix, iy, iz))
+            ls = leaf_size(cs, wp.vec3i(rx, ry, rz))
+            q = ray.o + t_enter * ray.d
+            lx = cell_index(tlo[0], float(rx) * icx, rx, q[0])
+            ly = cell_index(tlo[1], float(ry) * icy, ry, q[1])
+            lz = cell_index(tlo[2], float(rz) * icz, rz, q[2])
+            lsx = int(1)
+            lnx = lx + 1
+            if vx < 0.0:
+                lsx = -1
+                lnx = lx
+            lsy = int(1)
+            lny = ly + 1
+            if vy < 0.0:
+                lsy = -1
+                lny = ly
+            lsz = int(1)
+            lnz = lz + 1
+            if vz < 0.0:
+                lsz = -1
+                lnz = lz
+            ltx = (cell_plane(tlo[0], ls[0], lnx) - ox) * vx
+            lty = (cell_plane(tlo[1], ls[1], lny) - oy) * vy
+            ltz = (cell_plane(tlo[2], ls[2], lnz) - oz) * vz
+            leaf = tc[0] + (lz * ry + ly) * rx + lx
+            lsteps = int(0)
+            lmax = rx + ry + rz + 3
+            while lsteps < lmax:
+                lsteps += 1
+                cost += 1
+                j = offs[leaf]
+                e = offs[leaf + 1]
+                while j < e:
+                    prim = refs[j]
+                    j += 1
+                    r = intersect_triangle(tris, ray, prim, tmin, best_t)
+                    cost += 1
+                    if r[0] < best_t:
+                        best_t = r[0]
+                        best_u = r[1]
+                        best_v = r[2]
+                        best_p = prim
+                        if any_hit != 0:
+                            done = True
+                            break
+                if done:
+                    break
+                if ltx <= lty and ltx <= ltz:
+                    if best_t <= ltx or ltx >= t_exit:
+                        break
+                    lx += lsx
+                    if lx < 0 or lx >= rx:
+                        break
+                    lnx += lsx
+                    ltx = (cell_plane(tlo[0], ls[0], lnx) - ox) * vx
+                    leaf += lsx
+                elif lty <= ltz:
+                    if best_t <= lty or lty >= t_exit:
+                        break
+                    ly += lsy
+                    if ly < 0 or ly >= ry:
+                        break
+                    lny += lsy
+                    lty = (cell_plane(tlo[1], ls[1], lny) - oy) * vy
+                    leaf += lsy * rx
+                else:
+                    if best_t <= ltz or ltz >= t_exit:
+                        break
+                    lz += lsz
+                    if lz < 0 or lz >= rz:
+                        break
+                    lnz += lsz
+                    ltz = (cell_plane(tlo[2], ls[2], lnz) - oz) * vz
+                    leaf += lsz * rx * ry
+            if done:
                 break
-            c[a] = c[a] + s[a]
-            if c[a] < 0 or c[a] >= h.dims[a]:
+        if best_t <= t_exit or t_exit >= t1:
+            break
+        t_enter = wp.max(t_enter, t_exit)  # monotone
+        if tnx <= tny and tnx <= tnz:
+            ix += sx
+            if ix < 0 or ix >= dx:
                 break
-            nxt = c[a]
-            if s[a] > 0:
-                nxt = c[a] + 1
-            tn[a] = (cell_plane(h.org[a], h.cell_size[a], nxt) - ray.o[a]) * ray.inv_d[a]
-            t_enter = wp.max(t_enter, t_exit)  # monotone
-    if best.prim < 0:
-        best.t = wp.inf
+            nx += sx
+            tnx = (cell_plane(org[0], cs[0], nx) - ox) * vx
+            c += sx
+        elif tny <= tnz:
+            iy += sy
+            if iy < 0 or iy >= dy:
+                break
+            ny += sy
+            tny = (cell_plane(org[1], cs[1], ny) - oy) * vy
+            c += sy * dx
+        else:
+            iz += sz
+            if iz < 0 or iz >= dz:
+                break
+            nz += sz
+            tnz = (cell_plane(org[2], cs[2], nz) - oz) * vz
+            c += sz * dx * dy
+
+    best.cost = cost
+    if best_p >= 0:
+        best.t = best_t
+        best.prim = best_p
+        best.u = best_u
+        best.v = best_v
     return best
 
 

@@ -230,7 +230,7 @@ def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_h
     refs = g.refs
     tris = g.tris
     steps = int(0)
-    max_steps = g.max_steps
+    max_steps = g.max_steps  # each step moves one axis one cell forward: bounded
     while steps < max_steps:
         steps += 1
         r = ranges[c]
@@ -244,7 +244,7 @@ def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_h
             if use_mb != 0:
                 slot = prim & MAILBOX_MASK
                 if mb[slot] == prim:
-                    continue
+                    continue  # tested before on [tmin, a larger best_t): same answer
                 mb[slot] = prim
             q = intersect_triangle(tris, ray, prim, tmin, best_t)
             cost += 1
@@ -258,6 +258,8 @@ def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_h
                     break
         if hit_any:
             break
+        # leave through the nearest exit plane; stop once the best hit is no farther than this cell's
+        # exit (later cells start beyond it). tmax is the initial best_t, so it ends the walk too.
         if tnx <= tny and tnx <= tnz:
             if best_t <= tnx:
                 break

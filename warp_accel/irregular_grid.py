@@ -30,6 +30,28 @@ def _scan(src: wp.array, n: int):
     return out, int(out[n : n + 1].numpy()[0])
 
 
+def _resolution(e, density, n):
+    """Host twin of kernels.grid_resolution: Cleary's formula with thin axes pinned to 1."""
+    active = [True, True, True]
+    res = np.ones(3)
+    for _ in range(3):
+        idx = [a for a in range(3) if active[a]]
+        if not idx:
+            break
+        r = (density * n / float(np.prod(e[idx]))) ** (1.0 / len(idx))
+        again = False
+        for a in idx:
+            if e[a] * r < 1.0:
+                active[a] = False
+                res[a] = 1.0
+                again = True
+            else:
+                res[a] = e[a] * r
+        if not again:
+            break
+    return res
+
+
 @register("irregular_grid")
 class IrregularGridAccel(Accel):
     handle_type = K.IrregularGrid
@@ -44,8 +66,10 @@ class IrregularGridAccel(Accel):
             "second_density": None,  # None: from the preset (2.4)
             "merge_alpha": 0.995,
             "flatten": True,
+            "flatten_span": 3,  # octree levels per flattened map node (1..3; 1 = compacted octree)
             "expansion_passes": 3,
             "expansion_subset_only": True,
+            "compress": True,  # 16-byte cells where V < 65536 per axis (§2.8), else 32-byte cells
             "max_memory_bytes": 8 << 30,
             "keep_stages": False,  # tests: numpy snapshots of cells/refs/map after every pass
         }
@@ -68,10 +92,13 @@ class IrregularGridAccel(Accel):
             raise TypeError(f"merge_alpha must be a finite number, got {a!r}")
         if a > 1.0:
             raise ValueError(f"merge_alpha must be <= 1 (the merge loop would never stop), got {a}")
+        fs = self.param("flatten_span")
+        if fs not in (1, 2, 3) or isinstance(fs, bool):
+            raise ValueError(f"flatten_span must be 1, 2 or 3 (the 2-bit span field), got {fs!r}")
         e = self.param("expansion_passes")
         if isinstance(e, bool) or not isinstance(e, int) or e < 0:
             raise ValueError(f"expansion_passes must be an int >= 0, got {e!r}")
-        for name in ("expansion_subset_only", "flatten", "keep_stages"):
+        for name in ("expansion_subset_only", "flatten", "keep_stages", "compress"):
             if not isinstance(self.param(name), bool):
                 raise TypeError(f"{name} must be a bool")
         m = self.param("max_memory_bytes")
@@ -146,17 +173,27 @@ class IrregularGridAccel(Accel):
         h.tris = tris
         h.info = self.info
         h.voxel_map = self._map
-        h.cell_lo = self._cell_lo
-        h.cell_hi = self._cell_hi
         h.refs = self._refs
+        compact = self.param("compress") and int(max(self._vres)) < 65536
+        if compact:
+            cells = wp.empty(self._num_cells + 1, dtype=wp.vec4i, device=self.device)
+            self._launch(K.k_compress, self._num_cells, [self._cell_lo, self._cell_hi, cells])
+            self._tick("compress")
+            empty = wp.empty(0, dtype=wp.vec4i, device=self.device)
+            h.compact, h.cells, h.cell_lo, h.cell_hi = 1, cells, empty, empty
+            self.arrays["cells"] = cells
+        else:
+            h.compact, h.cells, h.cell_lo, h.cell_hi = 0, wp.empty(0, dtype=wp.vec4i, device=self.device), \
+                self._cell_lo, self._cell_hi
+            self.arrays["cell_lo"] = self._cell_lo
+            self.arrays["cell_hi"] = self._cell_hi
+        self.stats["compressed"] = bool(compact)
         v = self._vres
         # each step moves the voxel forward on at least one axis: the loop ends by itself,
         # the cap only guards against a broken structure
         h.max_steps = int(v[0] + v[1] + v[2] + 8)
         self.handle = h
         self.arrays["voxel_map"] = self._map
-        self.arrays["cell_lo"] = self._cell_lo
-        self.arrays["cell_hi"] = self._cell_hi
         self.arrays["refs"] = self._refs
         self.stats.update(
             cells=self._num_cells,
@@ -185,8 +222,7 @@ class IrregularGridAccel(Accel):
             emax = max(1.0, float(np.abs(b0lo).max()) * 1e-3)
         # flat-scene guard: a zero extent would give an infinite resolution and a zero-size voxel
         e = np.maximum(e, 1e-4 * emax)
-        r = (self.density("top_density") * n / float(np.prod(e))) ** (1.0 / 3.0)
-        dims = np.maximum(1, np.floor(e * r)).astype(np.int64)
+        dims = np.maximum(1, np.floor(_resolution(e, self.density("top_density"), n))).astype(np.int64)
         dims += dims % 2
         # cap so the top grid cannot exhaust memory on absurd aspect ratios
         self._mem_check("top grid", int(np.prod(dims)) * 40)
@@ -300,8 +336,8 @@ class IrregularGridAccel(Accel):
                                                        g_leaf, g_child])
         cid, ncells = _scan(g_leaf, words)
         voxel_map = wp.empty(words, dtype=int, device=dev)
-        cell_lo = wp.empty(ncells, dtype=wp.vec4i, device=dev)
-        cell_hi = wp.empty(ncells, dtype=wp.vec4i, device=dev)
+        cell_lo = wp.zeros(ncells, dtype=wp.vec4i, device=dev)
+        cell_hi = wp.zeros(ncells, dtype=wp.vec4i, device=dev)
         self._launch(K.k_build_map_cells, words, [g_lo, g_side, g_leaf, g_child, cid, voxel_map, cell_lo, cell_hi])
         nrefs = sum(k[2] for k in kept)
         keys = wp.empty(max(2 * nrefs, 2), dtype=int, device=dev)
@@ -318,7 +354,10 @@ class IrregularGridAccel(Accel):
             self._launch(K.k_ref_keys, nrefs, [gcell, cid, keys])
             # stable: refs of a cell come from one level, already ascending by primitive
             wp.utils.radix_sort_pairs(keys, vals, nrefs, end_bit=max(1, int(ncells).bit_length()))
-            self._launch(K.k_ref_ranges, nrefs, [keys, nrefs, cell_lo, cell_hi])
+            counts = wp.zeros(ncells + 1, dtype=int, device=dev)
+            self._launch(K.k_ref_counts, nrefs, [keys, counts])
+            first, _ = _scan(counts, ncells)
+            self._launch(K.k_ref_ranges, ncells, [first, counts, cell_lo, cell_hi])
             wp.copy(refs, vals, count=nrefs)
         self._map, self._cell_lo, self._cell_hi, self._refs = voxel_map, cell_lo, cell_hi, refs
         self._num_cells, self._num_refs = ncells, nrefs
@@ -393,22 +432,23 @@ class IrregularGridAccel(Accel):
         node_off = wp.full(words, -1, dtype=int, device=dev)
         base = self._ntop
         nlev = len(self._level_words)
-        roots = list(range(0, nlev, 3))
+        span = self.param("flatten_span")
+        roots = list(range(0, nlev, span))
         for lv in roots:
             offset, count = self._level_words[lv]
             sizes = wp.zeros(count + 1, dtype=int, device=dev)
-            self._launch(K.k_node_sizes, count, [old, depth, offset, sizes])
+            self._launch(K.k_node_sizes, count, [old, depth, offset, span, sizes])
             scanned, total = _scan(sizes, count)
             self._launch(K.k_node_offsets, count, [old, offset, base, scanned, node_off])
             base += total
         self._mem_check("flattened voxel map", base * 4)
         new = wp.empty(base, dtype=int, device=dev)
-        self._launch(K.k_flat_top, self._ntop, [old, depth, node_off, new])
+        self._launch(K.k_flat_top, self._ntop, [old, depth, node_off, span, new])
         for lv in roots:
             offset, count = self._level_words[lv]
-            slots = 1 << (3 * min(3, nlev - 1 - lv))
+            slots = 1 << (3 * min(span, nlev - 1 - lv))
             if slots > 1:
-                self._launch(K.k_flat_fill, (count, slots), [old, depth, node_off, offset, new])
+                self._launch(K.k_flat_fill, (count, slots), [old, depth, node_off, offset, span, new])
         self._map = new
 
     # ---- expansion

@@ -81,8 +81,15 @@ class TwoLevelGridAccel(Accel):
         for a in arrays:
             self._live -= a.size * wp.types.type_size_in_bytes(a.dtype)
 
-    def _scan_total(self, counts, offsets, n):
-        """Exclusive scan of counts[:n] into offsets; returns the total (two scalars read back)."""
+    def _scan_total(self, counts, offsets, n, max_count, what):
+        """Exclusive scan of counts[:n] into offsets; returns the total (two scalars read back).
+        Where n * max_count could pass int32, the total is first checked in float64."""
+        if n * max_count > _I32_MAX // 2:
+            total = wp.zeros(1, dtype=wp.float64, device=self.device)
+            wp.launch(K.sum_counts, n, [counts, total], device=self.device)
+            t = float(total.numpy()[0])
+            if t > _I32_MAX // 2:
+                raise ValueError(f"two_level_grid: {t:.0f} {what} overflow int32; lower top_density / leaf_density")
         wp.utils.array_scan(counts, offsets, inclusive=False)
         total = int(offsets[n - 1 : n].numpy()[0]) + int(counts[n - 1 : n].numpy()[0])
         return total
@@ -117,7 +124,7 @@ class TwoLevelGridAccel(Accel):
             counts = self._alloc(n, what="top pair counts")
             offsets = self._alloc(n, what="top pair offsets")
             wp.launch(K.count_top_pairs, n, [verts, org, inv, dims, counts], device=dev)
-            r1 = self._scan_total(counts, offsets, n)
+            r1 = self._scan_total(counts, offsets, n, num_cells, "top-level references")
             if r1 > _I32_MAX // 2:
                 raise ValueError(f"two_level_grid: {r1} top-level references overflow int32; lower top_density")
             top_keys = self._alloc(2 * r1, what="top pair keys")
@@ -140,7 +147,7 @@ class TwoLevelGridAccel(Accel):
                 K.leaf_resolution, num_cells, [top_offsets, size, float(self.param("leaf_density")), leaf_counts, packed],
                 device=dev,
             )
-            num_leaves = self._scan_total(leaf_counts, first, num_cells)
+            num_leaves = self._scan_total(leaf_counts, first, num_cells, 255**3, "leaves")
             if num_leaves > _I32_MAX - 1:
                 raise ValueError(f"two_level_grid: {num_leaves} leaves overflow int32; lower leaf_density")
             top_cells = self._alloc(num_cells, dtype=wp.vec2i, what="top cells")
@@ -148,26 +155,29 @@ class TwoLevelGridAccel(Accel):
             self._free(leaf_counts, packed, first, top_offsets)
             del leaf_counts, packed, first, top_offsets
 
-        # 4. (prim, leaf) pairs, one thread per top-level pair; sort; leaf ranges (CSR)
+        # 4. (prim, leaf) candidates from bboxes, one thread per top-level pair; the exact test
+        #    marks dead candidates with key = num_leaves; sort; leaf ranges (CSR); the live refs
+        #    are the prefix before the dead ones
         exact = 1 if self.param("exact_leaf_test") else 0
         with self._pass("leaf_pairs"):
             counts = self._alloc(r1, what="leaf pair counts")
             offsets = self._alloc(r1, what="leaf pair offsets")
-            args = [verts, org, size, dims, top_cells, top_keys, top_vals, exact]
+            args = [verts, org, size, dims, top_cells, top_keys, top_vals]
             wp.launch(K.count_leaf_pairs, r1, args + [counts], device=dev)
-            r2 = self._scan_total(counts, offsets, r1)
-            if r2 > _I32_MAX // 2:
-                raise ValueError(f"two_level_grid: {r2} leaf references overflow int32; lower leaf_density")
-            keys = self._alloc(2 * r2, what="leaf pair keys")
-            vals = self._alloc(2 * r2, what="leaf pair values")
-            wp.launch(K.emit_leaf_pairs, r1, args + [offsets, keys, vals], device=dev)
+            cand = self._scan_total(counts, offsets, r1, 255**3, "leaf references")
+            if cand > _I32_MAX // 2:
+                raise ValueError(f"two_level_grid: {cand} leaf references overflow int32; lower leaf_density")
+            keys = self._alloc(2 * cand, what="leaf pair keys")
+            vals = self._alloc(2 * cand, what="leaf pair values")
+            wp.launch(K.emit_leaf_pairs, r1, args + [exact, num_leaves, offsets, keys, vals], device=dev)
             self._free(counts, offsets, top_keys, top_vals)
             del counts, offsets, top_keys, top_vals
         with self._pass("leaf_sort"):
-            wp.utils.radix_sort_pairs(keys, vals, r2)
+            wp.utils.radix_sort_pairs(keys, vals, cand)
         with self._pass("leaf_ranges"):
             leaf_offsets = self._alloc(num_leaves + 1, what="leaf ranges")
-            wp.launch(K.csr_from_sorted, r2 + 1, [keys, r2, num_leaves, leaf_offsets], device=dev)
+            wp.launch(K.csr_from_sorted, cand + 1, [keys, cand, num_leaves, leaf_offsets], device=dev)
+            r2 = int(leaf_offsets[num_leaves : num_leaves + 1].numpy()[0])
             refs = self._alloc(r2, what="references")
             wp.copy(refs, vals, count=r2)
             self._free(keys, vals)
@@ -188,6 +198,7 @@ class TwoLevelGridAccel(Accel):
             top_cells=num_cells,
             top_refs=r1,
             leaves=num_leaves,
+            leaf_candidates=cand,
             refs=r2,
             refs_per_triangle=r2 / n,
             memory_breakdown={k: int(a.size * wp.types.type_size_in_bytes(a.dtype)) for k, a in self.arrays.items()},

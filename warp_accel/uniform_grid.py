@@ -46,10 +46,13 @@ class UniformGridAccel(Accel):
     @classmethod
     def defaults(cls):
         return {
-            "density": 2.0,  # lambda: cells ~= density * triangles
+            # lambda: cells ~= density * triangles. Measured single-thread against warp_mesh on camera rays:
+            # 3-5 best on dabrovic_sponza and the teapot; 2-3 on large, mostly empty scenes.
+            "density": 3.0,
             "max_resolution": 4096,  # per axis
             "max_memory_bytes": 4 * 2**30,  # structure arrays plus the sort's temporary buffers
-            "mailbox": False,  # per-ray direct-mapped cache of tested prim ids
+            # per-ray direct-mapped cache of tested prim ids: 1-3% faster on the teapot and sponza
+            "mailbox": True,
         }
 
     def _check_params(self):
@@ -73,11 +76,19 @@ class UniformGridAccel(Accel):
         if not isinstance(mb, (bool, np.bool_, int)) or mb not in (0, 1):
             raise TypeError(f"uniform_grid: mailbox must be a bool, got {mb!r}")
 
-        # grid geometry on the host (numpy, no kernel): the memory check must come before any launch
-        t0 = time.perf_counter()
-        tv = self.scene.vertices[self.scene.faces.reshape(-1)]
-        lo = tv.min(axis=0).astype(np.float64)
-        hi = tv.max(axis=0).astype(np.float64)
+    def _geometry(self):
+        """Grid box and resolution on the host (numpy); raises ValueError before any launch when the
+        cells alone would exceed the memory budget."""
+        dens = self.param("density")
+        mem = self.param("max_memory_bytes")
+
+        v = self.scene.vertices
+        used = np.zeros(v.shape[0], bool)
+        used[self.scene.faces.reshape(-1)] = True
+        if not used.all():  # bounds of the triangles, not of stray vertices
+            v = v[used]
+        lo = v.min(axis=0).astype(np.float64)
+        hi = v.max(axis=0).astype(np.float64)
         ext = hi - lo
         mag = float(max(np.abs(lo).max(), np.abs(hi).max()))
         # pad: keeps every triangle strictly inside plane 0 .. plane res despite float32 rounding, and
@@ -86,7 +97,7 @@ class UniformGridAccel(Accel):
         lo -= pad
         hi += pad
         n = self.scene.num_triangles
-        res = grid_resolution(hi - lo, n, float(dens), int(mres))
+        res = grid_resolution(hi - lo, n, float(dens), int(self.param("max_resolution")))
         cells = int(np.prod(res))
         if cells >= 2**31:
             raise ValueError(f"uniform_grid: {cells} cells overflow int32 cell indices; lower density or max_resolution")
@@ -98,7 +109,6 @@ class UniformGridAccel(Accel):
         self._lo = lo.astype(np.float32)
         self._res = res
         self._size = ((hi - lo) / res).astype(np.float32)
-        self._geom_seconds = time.perf_counter() - t0
 
     def _modules(self):
         return [K]
@@ -106,13 +116,15 @@ class UniformGridAccel(Accel):
     def _build(self):
         dev = self.device
         n = self.scene.num_triangles
+        t0 = time.perf_counter()
+        self._geometry()
+        passes = {"geometry": time.perf_counter() - t0}
         res = self._res
         cells = int(np.prod(res))
         lo = wp.vec3(*self._lo.tolist())
         size = wp.vec3(*self._size.tolist())
         inv_size = wp.vec3(*(1.0 / self._size.astype(np.float64)).astype(np.float32).tolist())
         resv = wp.vec3i(*[int(r) for r in res])
-        passes = {"geometry_host": self._geom_seconds}
 
         def timed(name, fn):
             t = time.perf_counter()

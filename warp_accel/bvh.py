@@ -1,0 +1,289 @@
+"""bvh: bounding volume hierarchy built level by level in kernels (median, binned SAH, sweep SAH),
+stored depth-first with skip indices; stackless, ordered-stack and closest-first-heap traversals."""
+
+import math
+import time
+
+import numpy as np
+import warp as wp
+
+from .kernels import bvh as K
+
+from .accel import Accel, register
+
+BUILDERS = ("binned_sah", "sweep_sah", "median")
+TRAVERSALS = {"stackless": 0, "ordered": 1, "heap": 2}
+# "auto": the fastest per query type, measured single-thread on the shared scenes (see the report)
+AUTO_CLOSEST = "ordered"
+AUTO_ANY = "ordered"
+NODE_BYTES = 36
+
+
+def _is_int(x):
+    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+
+
+def _is_number(x):
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
+
+
+@register("bvh")
+class BvhAccel(Accel):
+    handle_type = K.BvhHandle
+    closest_fn = K.bvh_closest_hit
+    any_fn = K.bvh_any_hit
+
+    @classmethod
+    def defaults(cls):
+        return {
+            "builder": "binned_sah",
+            "traversal": "auto",  # closest and any-hit; or set any_traversal separately
+            "any_traversal": None,  # None: as traversal
+            "cost_ratio": 1.0,  # intersection : traversal cost in the SAH
+            "max_leaf_size": 8,
+            "bins": 16,  # per axis, binned_sah (and sweep_sah below sweep_levels)
+            "sweep_levels": 64,  # sweep_sah: levels that use the exact sweep, deeper ones use bins
+            "max_depth": 48,  # <= the traversal stack (64)
+            "slices": None,  # partition work items per node (None: 1 on CPU, more on GPU)
+        }
+
+    def _check_params(self):
+        super()._check_params()
+        b = self.param("builder")
+        if b not in BUILDERS:
+            raise ValueError(f"bvh: builder must be one of {BUILDERS}, got {b!r}")
+        for name in ("traversal", "any_traversal"):
+            t = self.param(name)
+            if name == "any_traversal" and t is None:
+                continue
+            if t != "auto" and t not in TRAVERSALS:
+                raise ValueError(f"bvh: {name} must be 'auto' or one of {tuple(TRAVERSALS)}, got {t!r}")
+        cr = self.param("cost_ratio")
+        if not _is_number(cr):
+            raise TypeError(f"bvh: cost_ratio must be a number, got {type(cr).__name__}")
+        if not (math.isfinite(cr) and cr > 0.0):
+            raise ValueError(f"bvh: cost_ratio must be positive and finite, got {cr!r}")
+        for name, lo, hi in (("max_leaf_size", 1, 1 << 16), ("bins", 2, int(K.MAX_BINS)),
+                             ("sweep_levels", 0, 1 << 16), ("max_depth", 1, int(K.STACK_SIZE))):
+            v = self.param(name)
+            if not _is_int(v):
+                raise TypeError(f"bvh: {name} must be an int, got {type(v).__name__}")
+            if not (lo <= v <= hi):
+                raise ValueError(f"bvh: {name} must be in [{lo}, {hi}], got {v}")
+        s = self.param("slices")
+        if s is not None and (not _is_int(s) or s < 1):
+            raise ValueError(f"bvh: slices must be None or a positive int, got {s!r}")
+        # balanced halving must reach max_leaf_size within max_depth
+        n = self.scene.num_triangles
+        need = max(0, math.ceil(math.log2(max(1, -(-n // self.param("max_leaf_size"))))))
+        if need > self.param("max_depth"):
+            raise ValueError(f"bvh: {n} triangles need depth {need} with max_leaf_size="
+                             f"{self.param('max_leaf_size')} > max_depth={self.param('max_depth')}")
+
+    def _modules(self):
+        return [K]
+
+    def _mode(self, name, auto):
+        t = self.param(name)
+        if t is None:
+            t = self.param("traversal")
+        return TRAVERSALS[auto if t == "auto" else t]
+
+    def _build(self):
+        dev = self.device
+        n = self.scene.num_triangles
+        builder = self.param("builder")
+        nbins = self.param("bins")
+        max_leaf = self.param("max_leaf_size")
+        max_depth = self.param("max_depth")
+        ratio = float(self.param("cost_ratio"))
+        sweep_levels = self.param("sweep_levels") if builder == "sweep_sah" else 0
+        nlists = 1 if builder == "binned_sah" else 3
+        slices = self.param("slices") or (1 if dev.is_cpu else 4)
+        passes = {}
+
+        def timed(name, fn, *a, **kw):
+            t = time.perf_counter()
+            out = fn(*a, **kw)
+            if not dev.is_cpu:
+                wp.synchronize_device(dev)
+            passes[name] = passes.get(name, 0.0) + time.perf_counter() - t
+            return out
+
+        def launch(name, kernel, dim, args):
+            timed(name, wp.launch, kernel, dim, args, device=dev)
+
+        max_nodes = max(1, 2 * n - 1)
+        verts = self.scene.tri_verts_array(dev)
+
+        # --- per-triangle boxes and centroids, root bounds
+        def alloc():
+            a = {}
+            a["tri_lo"] = wp.empty(n, dtype=wp.vec3, device=dev)
+            a["tri_hi"] = wp.empty(n, dtype=wp.vec3, device=dev)
+            a["cent"] = wp.empty(n, dtype=wp.vec3, device=dev)
+            a["n_lo"] = wp.empty(max_nodes, dtype=wp.vec3, device=dev)
+            a["n_hi"] = wp.empty(max_nodes, dtype=wp.vec3, device=dev)
+            a["n_clo"] = wp.empty(max_nodes, dtype=wp.vec3, device=dev)
+            a["n_chi"] = wp.empty(max_nodes, dtype=wp.vec3, device=dev)
+            a["n_start"] = wp.zeros(max_nodes, dtype=int, device=dev)
+            a["n_count"] = wp.zeros(max_nodes, dtype=int, device=dev)
+            a["n_child"] = wp.full(max_nodes, -1, dtype=int, device=dev)
+            return a
+
+        A = timed("alloc", alloc)
+        inf = float("inf")
+        for key, v in (("n_lo", inf), ("n_hi", -inf), ("n_clo", inf), ("n_chi", -inf)):
+            A[key][0:1].fill_(wp.vec3(v, v, v))
+        A["n_count"][0:1].fill_(n)
+        launch("prim_bounds", K.prim_bounds, n, [verts, A["tri_lo"], A["tri_hi"], A["cent"], A["n_lo"], A["n_hi"],
+                                                 A["n_clo"], A["n_chi"]])
+
+        # --- primitive lists: one in any order (binned), or one per axis sorted by centroid
+        lists = wp.empty(nlists * n, dtype=int, device=dev)
+        other = wp.empty(nlists * n, dtype=int, device=dev)
+        bufs = [lists, other]  # level L reads bufs[L % 2] and writes bufs[(L + 1) % 2]
+        if nlists == 1:
+            launch("lists", K.iota, n, [lists])
+        else:
+            keys = wp.empty(2 * n, dtype=float, device=dev)
+            vals = wp.empty(2 * n, dtype=int, device=dev)
+            for axis in range(3):
+                launch("sort", K.centroid_keys, n, [A["cent"], axis, keys, vals])
+                timed("sort", wp.utils.radix_sort_pairs, keys, vals, n)
+                launch("sort", K.copy_int, n, [vals, lists, axis * n])
+            del keys, vals
+        side = wp.zeros(n, dtype=int, device=dev)
+        right_area = wp.empty(3 * n, dtype=float, device=dev) if sweep_levels > 0 else None
+
+        # per-level scratch, sized for the widest level (<= n nodes)
+        cap = max(1, n)
+        ax_cost = wp.empty(3 * cap, dtype=float, device=dev)
+        ax_nleft = wp.empty(3 * cap, dtype=int, device=dev)
+        ax_bin = wp.empty(3 * cap, dtype=int, device=dev)
+        s_rule = wp.empty(cap, dtype=int, device=dev)
+        s_axis = wp.empty(cap, dtype=int, device=dev)
+        s_nleft = wp.empty(cap, dtype=int, device=dev)
+        s_bin = wp.empty(cap, dtype=int, device=dev)
+        do_split = wp.empty(cap + 1, dtype=int, device=dev)
+        child_off = wp.empty(cap + 1, dtype=int, device=dev)
+        slice_left = wp.empty(cap * slices + 1, dtype=int, device=dev) if slices > 1 else None
+        slice_off = wp.empty(cap * slices + 1, dtype=int, device=dev) if slices > 1 else do_split  # unread
+        levels = []  # (begin, end) of each level's nodes
+        lb, le = 0, 1
+        level = 0
+        while lb < le:
+            levels.append((lb, le))
+            m = le - lb
+            if level < sweep_levels:
+                launch("eval", K.eval_sweep, (m, 3), [lb, n, A["n_start"], A["n_count"], lists, A["tri_lo"],
+                                                      A["tri_hi"], right_area, ax_cost, ax_nleft, ax_bin])
+                bin_rule = 0
+            elif builder == "median":
+                launch("eval", K.eval_median, (m, 3), [lb, n, A["n_start"], A["n_count"], A["n_clo"],
+                                                       A["n_chi"], lists, A["tri_lo"], A["tri_hi"], ax_cost,
+                                                       ax_nleft, ax_bin])
+                bin_rule = 0
+            else:
+                launch("eval", K.eval_binned, m, [lb, nbins, A["n_start"], A["n_count"], A["n_clo"],
+                                                       A["n_chi"], lists, A["tri_lo"], A["tri_hi"], A["cent"],
+                                                       ax_cost, ax_nleft, ax_bin])
+                bin_rule = 1
+            launch("split", K.split_nodes, m, [lb, level, max_depth, max_leaf, ratio, bin_rule, nlists,
+                                               A["n_count"], A["n_lo"], A["n_hi"], A["n_clo"], A["n_chi"],
+                                               ax_cost, ax_nleft, ax_bin, s_rule, s_axis, s_nleft, s_bin, do_split])
+            do_split[m:m + 1].zero_()
+            timed("split", wp.utils.array_scan, do_split[:m + 1], child_off[:m + 1], inclusive=False)
+            nsplit = int(child_off[m:m + 1].numpy()[0])
+            launch("split", K.emit_children, m, [lb, le, A["n_start"], A["n_count"], A["n_child"], A["n_lo"],
+                                                 A["n_hi"], A["n_clo"], A["n_chi"], do_split, child_off, s_nleft])
+            if nsplit == 0:
+                break
+            ms = m * slices
+            inline_side = 1 if nlists == 1 else 0
+            if not inline_side:
+                launch("partition", K.mark_sides, ms, [lb, n, nbins, slices, A["n_start"], A["n_count"],
+                                                       A["n_clo"], A["n_chi"], s_rule, s_axis, s_nleft, s_bin,
+                                                       lists, A["cent"], side])
+            for li in range(nlists):
+                base = li * n
+                if slices > 1:
+                    launch("partition", K.count_left, ms, [lb, base, nbins, slices, inline_side, A["n_start"],
+                                                           A["n_count"], A["n_clo"], A["n_chi"], s_rule, s_axis,
+                                                           s_nleft, s_bin, lists, A["cent"], side, slice_left])
+                    timed("partition", wp.utils.array_scan, slice_left[:ms], slice_off[:ms], inclusive=False)
+                launch("partition", K.scatter_sides, ms, [lb, base, nbins, slices, inline_side, 1 if li == 0 else 0,
+                                                          A["n_start"], A["n_count"], A["n_child"], s_rule, s_axis,
+                                                          s_nleft, s_bin, slice_off, lists, side, other, A["tri_lo"],
+                                                          A["tri_hi"], A["cent"], A["n_lo"], A["n_hi"], A["n_clo"],
+                                                          A["n_chi"]])
+            lists, other = other, lists
+            lb, le = le, le + 2 * nsplit
+            level += 1
+
+        num_nodes = levels[-1][1]
+        depth = len(levels) - 1
+        if depth > max_depth or depth >= int(K.STACK_SIZE):
+            raise ValueError(f"bvh: depth {depth} exceeds max_depth {max_depth} (builder bug)")
+
+        # --- depth-first order: subtree sizes bottom-up, offsets top-down, then scatter
+        size = wp.empty(num_nodes, dtype=int, device=dev)
+        dfs = wp.zeros(num_nodes, dtype=int, device=dev)
+        for lb, le in reversed(levels):
+            launch("dfs", K.subtree_sizes, le - lb, [lb, A["n_child"], size])
+        for lb, le in levels:
+            launch("dfs", K.dfs_offsets, le - lb, [lb, A["n_child"], size, dfs])
+        nodes = wp.empty(num_nodes, dtype=K.BvhNode, device=dev)
+        order = wp.empty(n, dtype=int, device=dev)
+        for level, (lb, le) in enumerate(levels):
+            launch("dfs", K.emit_nodes, le - lb, [lb, A["n_lo"], A["n_hi"], A["n_start"], A["n_count"],
+                                                  A["n_child"], size, dfs, bufs[level % 2], nodes, order])
+        del bufs, lists, other
+
+        # --- triangles in leaf order (one copy, in the layout of triangle_test)
+        src = timed("reorder", self.triangles)
+        tris = K.Triangles()
+        tris.fast = src.fast
+        tris.data = wp.empty(3 * n, dtype=wp.vec3, device=dev)
+        launch("reorder", K.reorder_tris, n, [order, src.data, tris.data])
+        self.arrays["triangles"] = tris.data
+        self.arrays["nodes"] = nodes
+        self.arrays["prim_idx"] = order
+
+        h = K.BvhHandle()
+        h.tris = tris
+        h.nodes = nodes
+        h.prim_idx = order
+        h.num_nodes = num_nodes
+        h.closest_mode = self._mode("traversal", AUTO_CLOSEST)
+        h.any_mode = self._mode("any_traversal", AUTO_ANY)
+        self.handle = h
+        self.num_nodes = num_nodes
+        wp.synchronize_device(dev)
+        passes_total = sum(passes.values())
+
+        # --- stats (after the build passes; kept out of pass_seconds' build total)
+        t0 = time.perf_counter()
+        sah = wp.zeros(1, dtype=float, device=dev)
+        hist = wp.zeros(max_leaf + 1, dtype=int, device=dev)
+        wp.launch(K.tree_stats, num_nodes, [nodes, ratio, sah, hist], device=dev)
+        hist = hist.numpy()
+        leaves = int(hist.sum())
+        sizes = np.arange(len(hist))
+        passes["stats"] = time.perf_counter() - t0
+        self.stats.update({
+            "builder": builder,
+            "traversal": {v: k for k, v in TRAVERSALS.items()}[h.closest_mode],
+            "any_traversal": {v: k for k, v in TRAVERSALS.items()}[h.any_mode],
+            "nodes": num_nodes,
+            "leaves": leaves,
+            "depth": depth,
+            "sah_cost": float(sah.numpy()[0]),
+            "cost_ratio": ratio,
+            "leaf_size_hist": {int(s): int(c) for s, c in zip(sizes, hist) if c},
+            "mean_leaf_size": float((sizes * hist).sum() / max(1, leaves)),
+            "max_leaf_size": int(sizes[hist > 0].max()) if leaves else 0,
+            "pass_seconds": passes,
+            "build_passes_seconds": passes_total,
+            "node_bytes": NODE_BYTES,
+        })

@@ -1,0 +1,307 @@
+"""kdtree: SAH kd-tree built level by level in Warp kernels; near/far (stack) or kd-restart traversal."""
+
+import math
+import time
+
+import numpy as np
+import warp as wp
+
+from .kernels import kdtree as K
+
+from .accel import Accel, register
+
+TRAVERSALS = {"stack": 0, "restart": 1}
+
+# bytes held per reference while one level is built (refs, ref_node, clipped box 24, side flags,
+# their scans, next level's refs + ref_node) plus its final leaf entry
+_BUILD_BYTES_PER_REF = 4 + 4 + 24 + 4 * 4 + 8 + 4
+# per level node: box 24, start, count, tight box 24, axis, counts, 6 alloc/scan words, words 8, bins slot
+_BUILD_BYTES_PER_NODE = 24 + 8 + 24 + 4 + 8 + 24 + 8 + 8
+
+
+def _scalar(a, i):
+    return int(a[i : i + 1].numpy()[0])
+
+
+@register("kdtree")
+class KdTreeAccel(Accel):
+    handle_type = K.KdTree
+    closest_fn = K.kdtree_closest_hit
+    any_fn = K.kdtree_any_hit
+
+    @classmethod
+    def defaults(cls):
+        return {
+            "cost_ratio": 80.0,  # intersection : traversal cost
+            "empty_bonus": 0.2,  # SAH discount for a candidate with an empty side
+            "empty_cut": 0.1,  # split off an empty slab of at least this fraction of the extent first
+            "min_volume": 1e-9,  # small-volume stop, fraction of the root volume
+            "max_depth": None,  # default round(8 + 1.3 log2 N), at most the traversal stack
+            "max_ref_factor": 8.0,  # references (leaf entries) at most this many per triangle
+            "bins": 32,  # binned bound events per axis for nodes with many references
+            "traversal": "stack",  # "stack" (near/far) or "restart" (stackless kd-restart)
+            "max_memory_bytes": 2**32,
+        }
+
+    def _check_params(self):
+        super()._check_params()
+        p = self.param
+        for name in ("cost_ratio", "empty_bonus", "empty_cut", "min_volume", "max_ref_factor"):
+            v = p(name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise TypeError(f"kdtree: {name} must be a finite number, got {v!r}")
+        if p("cost_ratio") <= 0:
+            raise ValueError("kdtree: cost_ratio must be > 0")
+        if not 0.0 <= p("empty_bonus") < 1.0:
+            raise ValueError("kdtree: empty_bonus must be in [0, 1)")
+        if not 0.0 < p("empty_cut") <= 1.0:
+            raise ValueError("kdtree: empty_cut must be in (0, 1] (1 disables the cut-off)")
+        if p("min_volume") < 0:
+            raise ValueError("kdtree: min_volume must be >= 0")
+        if p("max_ref_factor") < 1.0:
+            raise ValueError("kdtree: max_ref_factor must be >= 1")
+        b = p("bins")
+        if isinstance(b, bool) or not isinstance(b, int) or not 2 <= b <= 1024:
+            raise ValueError(f"kdtree: bins must be an int in [2, 1024], got {b!r}")
+        d = p("max_depth")
+        if d is not None and (isinstance(d, bool) or not isinstance(d, int) or not 0 <= d <= K.STACK_SIZE):
+            raise ValueError(f"kdtree: max_depth must be an int in [0, {K.STACK_SIZE}] (the traversal stack), got {d!r}")
+        if p("traversal") not in TRAVERSALS:
+            raise ValueError(f"kdtree: traversal must be one of {sorted(TRAVERSALS)}, got {p('traversal')!r}")
+        m = p("max_memory_bytes")
+        if isinstance(m, bool) or not isinstance(m, int) or m <= 0:
+            raise TypeError(f"kdtree: max_memory_bytes must be a positive int, got {m!r}")
+        # worst case the limits allow: every level at max_ref_factor references per triangle
+        n = self.scene.num_triangles
+        max_refs = int(p("max_ref_factor") * n)
+        worst = 36 * n + max_refs * _BUILD_BYTES_PER_REF + 2 * max_refs * _BUILD_BYTES_PER_NODE
+        if worst > m:
+            raise ValueError(
+                f"kdtree: max_ref_factor={p('max_ref_factor')} allows up to {worst} bytes for {n} triangles, "
+                f"over max_memory_bytes={m}; lower max_ref_factor or raise max_memory_bytes"
+            )
+
+    def _modules(self):
+        return [K]
+
+    def max_depth(self):
+        d = self.param("max_depth")
+        if d is None:
+            d = int(round(8 + 1.3 * math.log2(max(1, self.scene.num_triangles))))
+        return min(d, K.STACK_SIZE)
+
+    def _build(self):
+        dev = self.device
+        n = self.scene.num_triangles
+        verts = self.scene.tri_verts_array(dev)
+        tris = self.triangles()
+        p = self.param
+        nb = p("bins")
+        max_depth = self.max_depth()
+        max_refs = int(p("max_ref_factor") * n)
+        mem_limit = p("max_memory_bytes")
+        times = {k: 0.0 for k in ("bounds", "bins", "split", "classify", "scan", "emit", "assemble")}
+
+        def timed(name, fn):
+            t0 = time.perf_counter()
+            fn()
+            wp.synchronize_device(dev)
+            times[name] += time.perf_counter() - t0
+
+        big = 3.0e38
+        nd_lo = wp.full(1, wp.vec3(big, big, big), dtype=wp.vec3, device=dev)
+        nd_hi = wp.full(1, wp.vec3(-big, -big, -big), dtype=wp.vec3, device=dev)
+        refs = wp.empty(n, dtype=int, device=dev)
+        ref_node = wp.empty(n, dtype=int, device=dev)
+
+        def root():
+            wp.launch(K.scene_bounds, 3 * n, [verts, nd_lo, nd_hi], device=dev)
+            wp.launch(K.init_root, n, [refs, ref_node], device=dev)
+
+        timed("bounds", root)
+        nd_start = wp.zeros(1, dtype=int, device=dev)
+        nd_count = wp.full(1, n, dtype=int, device=dev)
+        root_lo = nd_lo.numpy()[0]
+        root_hi = nd_hi.numpy()[0]
+        ext = (root_hi.astype(np.float64) - root_lo)
+        diag = float(np.linalg.norm(ext))
+        vol_eps = max(diag * 1e-6, 1e-30)
+        root_vol = float(np.prod(np.maximum(ext, vol_eps)))
+        min_volume = p("min_volume") * root_vol
+        # thinnest child slab: far above float rounding of t for rays from within ~16 scene sizes
+        min_width = 1e-6 * (float(np.abs(np.concatenate([root_lo, root_hi])).max()) + diag)
+
+        level_words, level_prims = [], []
+        m, r = 1, n
+        node_total, leaf_total, depth = 0, 0, 0
+        stopped_by = None
+        while m > 0:
+            ref_lo = wp.empty(r, dtype=wp.vec3, device=dev)
+            ref_hi = wp.empty(r, dtype=wp.vec3, device=dev)
+            tight_lo = wp.full(m, wp.vec3(big, big, big), dtype=wp.vec3, device=dev)
+            tight_hi = wp.full(m, wp.vec3(-big, -big, -big), dtype=wp.vec3, device=dev)
+            timed("bounds", lambda: wp.launch(
+                K.ref_bounds, r, [verts, refs, ref_node, nd_lo, nd_hi, ref_lo, ref_hi, tight_lo, tight_hi], device=dev))
+
+            need = wp.zeros(m + 1, dtype=int, device=dev)
+            bin_slot = wp.empty(m + 1, dtype=int, device=dev)
+
+            def slots():
+                wp.launch(K.bin_flags, m, [nd_count, need], device=dev)
+                wp.utils.array_scan(need, bin_slot, inclusive=False)
+
+            timed("scan", slots)
+            n_slots = _scalar(bin_slot, m)
+            bins = wp.zeros(max(1, n_slots * 6 * nb), dtype=int, device=dev)
+            timed("bins", lambda: wp.launch(
+                K.bin_events, r, [ref_node, ref_lo, ref_hi, nd_lo, nd_hi, nd_count, bin_slot, nb, bins], device=dev))
+
+            axis = wp.empty(m, dtype=int, device=dev)
+            words = wp.zeros(2 * m, dtype=int, device=dev)
+            words_f = words.view(float)
+            force = 0
+            while True:
+                timed("split", lambda: (
+                    wp.launch(K.choose_split, m, [
+                        nd_lo, nd_hi, nd_start, nd_count, tight_lo, tight_hi, bin_slot, bins, ref_lo, ref_hi,
+                        nb, depth, max_depth, force, float(p("cost_ratio")), float(p("empty_bonus")),
+                        float(p("empty_cut")), float(min_volume), float(vol_eps), float(min_width), axis, words_f],
+                        device=dev),
+                    wp.launch(K.tag_axis, m, [axis, words], device=dev)))
+                flag_l = wp.empty(r, dtype=int, device=dev)
+                flag_r = wp.empty(r, dtype=int, device=dev)
+                cnt_l = wp.zeros(m, dtype=int, device=dev)
+                cnt_r = wp.zeros(m, dtype=int, device=dev)
+                timed("classify", lambda: wp.launch(K.classify, r, [
+                    verts, refs, ref_node, ref_lo, ref_hi, nd_lo, nd_hi, axis, words_f,
+                    flag_l, flag_r, cnt_l, cnt_r], device=dev))
+                child_refs = wp.zeros(m + 1, dtype=int, device=dev)
+                leaf_refs = wp.zeros(m + 1, dtype=int, device=dev)
+                child_nodes = wp.zeros(m + 1, dtype=int, device=dev)
+                ref_off = wp.empty(m + 1, dtype=int, device=dev)
+                leaf_off = wp.empty(m + 1, dtype=int, device=dev)
+                child_off = wp.empty(m + 1, dtype=int, device=dev)
+
+                def alloc():
+                    wp.launch(K.node_alloc, m, [axis, nd_count, cnt_l, cnt_r, child_refs, leaf_refs, child_nodes],
+                              device=dev)
+                    wp.utils.array_scan(child_refs, ref_off, inclusive=False)
+                    wp.utils.array_scan(leaf_refs, leaf_off, inclusive=False)
+                    wp.utils.array_scan(child_nodes, child_off, inclusive=False)
+
+                timed("scan", alloc)
+                new_r, leaf_r, new_m = _scalar(ref_off, m), _scalar(leaf_off, m), _scalar(child_off, m)
+                # bounds: references (leaf entries so far + live ones never shrink) and memory
+                held = 8 * (node_total + m) + 4 * (leaf_total + leaf_r) + 36 * n
+                need_bytes = held + new_r * _BUILD_BYTES_PER_REF + new_m * _BUILD_BYTES_PER_NODE
+                if force == 0 and new_r > 0 and (leaf_total + leaf_r + new_r > max_refs or need_bytes > mem_limit):
+                    stopped_by = "max_ref_factor" if leaf_total + leaf_r + new_r > max_refs else "max_memory_bytes"
+                    force = 1
+                    continue
+                break
+
+            scan_l = wp.empty(r, dtype=int, device=dev)
+            scan_r = wp.empty(r, dtype=int, device=dev)
+
+            def scans():
+                wp.utils.array_scan(flag_l, scan_l, inclusive=False)
+                wp.utils.array_scan(flag_r, scan_r, inclusive=False)
+
+            timed("scan", scans)
+            next_lo = wp.empty(max(new_m, 1), dtype=wp.vec3, device=dev)
+            next_hi = wp.empty(max(new_m, 1), dtype=wp.vec3, device=dev)
+            next_start = wp.empty(max(new_m, 1), dtype=int, device=dev)
+            next_count = wp.empty(max(new_m, 1), dtype=int, device=dev)
+            next_refs = wp.empty(max(new_r, 1), dtype=int, device=dev)
+            next_node = wp.empty(max(new_r, 1), dtype=int, device=dev)
+            leaf_prims = wp.empty(max(leaf_r, 1), dtype=int, device=dev)
+
+            def emit():
+                wp.launch(K.emit_nodes, m, [
+                    axis, nd_lo, nd_hi, nd_count, cnt_l, cnt_r, ref_off, leaf_off, child_off,
+                    leaf_total, node_total + m, words, words_f, next_lo, next_hi, next_start, next_count], device=dev)
+                wp.launch(K.emit_refs, r, [
+                    refs, ref_node, axis, nd_start, flag_l, flag_r, scan_l, scan_r, cnt_l, ref_off, leaf_off,
+                    child_off, leaf_prims, next_refs, next_node], device=dev)
+
+            timed("emit", emit)
+            level_words.append(words)
+            level_prims.append((leaf_prims, leaf_r))
+            node_total += m
+            leaf_total += leaf_r
+            if new_m > 0:
+                depth += 1
+            m, r = new_m, new_r
+            nd_lo, nd_hi, nd_start, nd_count = next_lo, next_hi, next_start, next_count
+            refs, ref_node = next_refs, next_node
+
+        # one contiguous node array (breadth-first, as emitted) and one leaf primitive list
+        all_words = wp.empty(2 * node_total, dtype=int, device=dev)
+        prims = wp.empty(max(leaf_total, 1), dtype=int, device=dev)
+
+        def assemble():
+            off = 0
+            for w in level_words:
+                wp.copy(all_words, w, dest_offset=off, count=w.shape[0])
+                off += w.shape[0]
+            off = 0
+            for a, c in level_prims:
+                if c:
+                    wp.copy(prims, a, dest_offset=off, count=c)
+                off += c
+
+        timed("assemble", assemble)
+
+        h = K.KdTree()
+        h.tris = tris
+        h.words = all_words
+        h.splits = all_words.view(float)
+        h.prims = prims
+        h.lo = wp.vec3(*root_lo.tolist())
+        h.hi = wp.vec3(*root_hi.tolist())
+        h.traversal = TRAVERSALS[p("traversal")]
+        self.handle = h
+        self.arrays["nodes"] = all_words
+        self.arrays["prims"] = prims
+
+        w = all_words.numpy().reshape(-1, 2)
+        leaf = (w[:, 0] & 3) == 3
+        counts = w[leaf, 0] >> 2
+        self.stats.update(
+            nodes=int(node_total),
+            leaves=int(leaf.sum()),
+            empty_leaves=int((counts == 0).sum()),
+            depth=int(depth),
+            max_depth=int(max_depth),
+            references=int(leaf_total),
+            duplication=float(leaf_total) / n,
+            max_leaf_refs=int(counts.max()) if counts.size else 0,
+            avg_leaf_refs=float(counts[counts > 0].mean()) if (counts > 0).any() else 0.0,
+            stopped_by=stopped_by,
+            traversal=p("traversal"),
+            pass_seconds=times,
+        )
+
+    # ---- host-side decoding (tests, debugging): mirrors the node accessors in kernels/kdtree.py
+    def leaves(self):
+        """List of (lo, hi, prims) for every leaf, walking the tree on the host."""
+        w = self.arrays["nodes"].numpy().reshape(-1, 2)
+        f = self.arrays["nodes"].numpy().view(np.float32).reshape(-1, 2)
+        prims = self.arrays["prims"].numpy()
+        lo0 = np.array(self.handle.lo, dtype=np.float32)
+        hi0 = np.array(self.handle.hi, dtype=np.float32)
+        out, todo = [], [(0, lo0, hi0)]
+        while todo:
+            i, lo, hi = todo.pop()
+            w0, w1 = int(w[i, 0]), int(w[i, 1])
+            if (w0 & 3) == 3:
+                c = w0 >> 2
+                out.append((lo, hi, prims[w1 : w1 + c]))
+                continue
+            a, s = w0 & 3, f[i, 0]
+            hl, lr = hi.copy(), lo.copy()
+            hl[a] = s
+            lr[a] = s
+            todo.append((w1, lo, hl))
+            todo.append((w1 + 1, lr, hi))
+        return out

@@ -174,7 +174,7 @@ def run_animation(anim, kinds, width, height, repeats, device="cpu", threads=Non
                 rec["error"] = repr(e)
                 log(f"  {kind}: build failed: {e!r}")
                 continue
-            sec = time_trace(accel, rs, threads, repeats)
+            sec = time_trace(accel, rs, threads, repeats, min)
             hits = rs.hits()
             if kind == "warp_mesh":
                 ref_hits = hits
@@ -192,7 +192,7 @@ def run_animation(anim, kinds, width, height, repeats, device="cpu", threads=Non
         refit.mesh.refit()
         wp.synchronize_device(dev)
         refit_s = time.perf_counter() - t0
-        sec = time_trace(refit, rs, threads, repeats)
+        sec = time_trace(refit, rs, threads, repeats, min)
         _record_compare(rec, rs.hits(), ref_hits, scene, rs, oracle)
         if frame > 0:
             rec["build"].append(refit_s)

@@ -13,8 +13,9 @@ for the test). Progress goes to stderr. Writes to --out:
   <scene>.png   per scene, shaded picture beside the cost heatmap of every row (from benchmark.py);
   sweep_<scene>.png  grid quality sweeps, MRay/s against memory and against build time.
 
-Timing rules are benchmark.py's: kernel compile and a warm-up excluded, medians of repeats, ratios to
-warp_mesh on the same rays in the same process. Error figures come from ``wa.compare``: disagreements
+Timing rules are benchmark.py's (kernel compile and a warm-up excluded, ratios to warp_mesh on the same
+rays in the same process), except that a trace time is the best of the repeats, not their median: on a
+shared CPU the minimum is the stable figure. Error figures come from ``wa.compare``: disagreements
 with warp_mesh and the oracle-confirmed errors among them. The leak rate is measured on closed meshes
 (sphere, room): rays from inside aimed at vertices and edges must hit something; a miss is a leak."""
 
@@ -48,18 +49,18 @@ PRESETS = {
     "full": dict(
         shared=None,  # every .ply in the shared scenes directory
         procedural=[("sphere", {}), ("stadium", {}), ("soup", {}), ("slivers", {}), ("flat", {}), ("room", {})],
-        width=128, height=96, repeats=3, build_repeats=2, variants=True,
+        width=160, height=120, repeats=5, build_repeats=2, variants=True,
         tradeoff_scenes=[("sphere", {}), ("room", {})], leak_rays=16384,
         sweep_scenes=["utah_teapot", "dabrovic_sponza"], sweep_values="full",
-        dynamic=dict(frames=6, sheet_res=128, copies=16, width=128, height=96, mesh="utah_teapot.ply"),
+        dynamic=dict(frames=6, sheet_res=128, copies=16, width=256, height=192, mesh="utah_teapot.ply"),
     ),
     "quick": dict(
         shared=["utah_teapot", "dabrovic_sponza", "stanford_bunny"],
         procedural=[("sphere", {}), ("room", {})],
-        width=64, height=48, repeats=2, build_repeats=1, variants=False,
+        width=96, height=72, repeats=3, build_repeats=1, variants=False,
         tradeoff_scenes=[("sphere", {}), ("room", {})], leak_rays=4096,
         sweep_scenes=["utah_teapot"], sweep_values="quick",
-        dynamic=dict(frames=4, sheet_res=64, copies=4, width=64, height=48, mesh="utah_teapot.ply"),
+        dynamic=dict(frames=4, sheet_res=64, copies=4, width=128, height=96, mesh="utah_teapot.ply"),
     ),
     "tiny": dict(
         shared=[],
@@ -231,13 +232,15 @@ def run_main(cfg, args, data, out, only=None):
         log(f"[report {time.perf_counter() - args.t0:.0f}s] scene {i + 1}/{len(jobs)}")
         ns = argparse.Namespace(width=cfg["width"], height=cfg["height"], repeats=cfg["repeats"],
                                 build_repeats=1 if scene.num_triangles > 200_000 else cfg["build_repeats"],
-                                kinds=args.kinds, variants=cfg["variants"], out=out, keep_panels=True)
+                                kinds=args.kinds, variants=cfg["variants"], out=out, keep_panels=True,
+                                trace_stat=min)
         res = B.bench_scene(scene, ns, args.device, inside)
         panels = res.pop("panels")
         data["rows"] += [finish_row(r, scene.name) for r in res.pop("rows")]
         res["png"] = os.path.basename(res["png"]) if res["png"] else None
         data["scenes"].append(res)
-        heat_rows.append((scene.name, [p for p in panels if p[0].endswith("[default]")]))
+        # default variants only; a kind that counts no cost (warp_mesh: wp.Mesh does not expose it) is left out
+        heat_rows.append((scene.name, [p for p in panels if p[0].endswith("[default]") and p[2].any()]))
         save(data, out)
     if heat_rows and out:
         data["images"]["heatmaps"] = heatmap_grid(heat_rows, cfg["width"], cfg["height"], out)
@@ -306,7 +309,9 @@ def run_tradeoffs(cfg, args, data):
             o, d = inside_rays(scene, cfg["leak_rays"])
             ray_sets.append(B.RaySet("inside", o, d, None, False, args.device))
         ns = argparse.Namespace(width=cfg["width"], height=cfg["height"], repeats=cfg["repeats"],
-                                build_repeats=cfg["build_repeats"])
+                                build_repeats=cfg["build_repeats"], trace_stat=min)
+        # brute force is here for its triangle test's leaks, not its speed: one timed trace
+        ns_bf = argparse.Namespace(**dict(vars(ns), repeats=1))
         refs, oracle, done = {}, wa.Oracle(scene), {}
         for group, kind, params in tradeoff_settings(kinds, scene.num_triangles):
             full = dict(wa.accel._REGISTRY[kind].defaults(), triangle_test="watertight")
@@ -315,7 +320,8 @@ def run_tradeoffs(cfg, args, data):
             if key not in done:  # the default setting appears in several groups: measured once
                 log(f"  {kind} [{label_of(params)}] ...")
                 # triangle_test is the Accel's own argument, the rest are the kind's parameters
-                done[key] = bench_point(scene, kind, params, ray_sets, refs, oracle, ns, args.device)
+                done[key] = bench_point(scene, kind, params, ray_sets, refs, oracle,
+                                        ns_bf if kind == "brute_force" else ns, args.device)
             row = done[key]
             rec = {"scene": scene.name, "closed": closed, "group": group, "kind": kind, "label": label_of(params),
                    "params": params}
@@ -370,7 +376,7 @@ def run_sweeps(cfg, args, data):
         rs = B.make_rays(scene, cfg["width"], cfg["height"], args.device, inside)
         ray_sets = [r for r in rs if r.name in ("primary", "diffuse")]
         ns = argparse.Namespace(width=cfg["width"], height=cfg["height"], repeats=cfg["repeats"],
-                                build_repeats=cfg["build_repeats"])
+                                build_repeats=cfg["build_repeats"], trace_stat=min)
         refs, oracle = {}, wa.Oracle(scene)
         pts = []
         for kind, params in [("warp_mesh", {})] + sweep_points(values):
@@ -500,11 +506,33 @@ def markdown_from_json(data):
     L = []
     L.append(f"Device `{m['device']}` ({m['device_name']}), Warp {m['warp']}, commit `{m['commit']}`, "
              f"preset `{m['preset']}`, {fmt(m['resolution'][0])}x{fmt(m['resolution'][1])} primary rays, "
-             f"median of {fmt(m['repeats'])} timed traces after a warm-up, {fmt(m['elapsed_seconds'])} s in all "
+             f"best of {fmt(m['repeats'])} timed traces after a warm-up (build: median of {fmt(m['build_repeats'])}), {fmt(m['elapsed_seconds'])} s in all "
              f"({m['date']}). MRay/s with one thread and with all threads ({fmt(th)}); in brackets the ratio to "
              f"`warp_mesh` on the same rays in the same run. Errors: oracle-confirmed wrong results "
              f"(this row / `warp_mesh`) among the rays where the two disagree; max |Δt| over the rays both hit.")
     modes = ["1"] if th == 1 else ["1", str(th)]
+
+    ok = [r for r in data["rows"] if "error_short" not in r]
+    if ok:
+        L += ["", "### Which to pick", "",
+              "Per scene, the best row for each figure (one thread; ratio to `warp_mesh` in brackets). "
+              "Rows with oracle-confirmed errors are not candidates.", "",
+              "| scene | fastest primary | fastest shadow | fastest diffuse | fastest build (s) | least memory (MiB) |",
+              "|---|---|---|---|---|---|"]
+        for sc in data["scenes"]:
+            rows = [r for r in ok if r["scene"] == sc["scene"] and not r["ours_wrong"]]
+            if not rows:
+                continue
+            name = lambda r: r["kind"] if r["variant"] == "default" else f"{r['kind']} [{r['variant']}]"  # noqa: E731
+            cells = [sc["scene"]]
+            for n in ("primary", "shadow", "diffuse"):
+                r = max(rows, key=lambda r: r["rays"][n]["mrays_1t"])
+                cells.append(f"{name(r)}: {fmt(r['rays'][n]['mrays_1t'])} ({fmt(r['rays'][n]['ratio_1t'])}x)")
+            r = min(rows, key=lambda r: r["build_seconds"])
+            cells.append(f"{name(r)}: {fmt(r['build_seconds'])}")
+            r = min(rows, key=lambda r: r["memory_mib"])
+            cells.append(f"{name(r)}: {fmt(r['memory_mib'])}")
+            L.append("| " + " | ".join(cells) + " |")
 
     L += ["", "### Every structure on every scene", ""]
     for sc in data["scenes"]:
@@ -537,7 +565,7 @@ def markdown_from_json(data):
         L.append("")
     if data["images"].get("heatmaps"):
         L += ["Per-pixel cost (cells or nodes visited + triangles tested) of every structure on the same view, "
-              "one scene per row, the same scale within a row:", "", f"![cost heatmaps]({data['images']['heatmaps']})", ""]
+              "one scene per row, the same scale within a row (`warp_mesh` counts no cost and is left out):", "", f"![cost heatmaps]({data['images']['heatmaps']})", ""]
 
     passes = [r for r in data["rows"] if r.get("pass_seconds")]
     if passes:
@@ -550,7 +578,9 @@ def markdown_from_json(data):
     if data["tradeoffs"]:
         L += ["### Speed against error", "",
               "One thread, ratio to `warp_mesh` in brackets. Leaks: rays from inside a closed mesh, aimed at its "
-              "vertices and edges, that escape (miss everything).", ""]
+              "vertices (half of them) and at points of its edges, that escape (miss everything). The oracle "
+              "counts a ray through an edge or a vertex as a tie, not an error, so a leak shows as a "
+              "disagreement and in the leak columns.", ""]
         for name in dict.fromkeys(t["scene"] for t in data["tradeoffs"]):
             L += [f"**{name}**", "",
                   "| group | kind | setting | build s | memory MiB | primary MRay/s | diffuse MRay/s | disagree | "

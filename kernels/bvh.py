@@ -22,7 +22,8 @@ MAX_BINS = wp.constant(32)
 # split rules (per node, decided by split_nodes)
 RULE_LEAF = wp.constant(0)
 RULE_BIN = wp.constant(1)  # left = centroid bin <= split_bin on axis
-RULE_INDEX = wp.constant(2)  # left = the first nleft slots of the axis' list (sweep, median, fallback)
+RULE_INDEX = wp.constant(2)  # left = the first nleft slots of the axis' list (sweep, median)
+RULE_HALVE = wp.constant(3)  # as RULE_INDEX with nleft = c / 2: the fallback (no useful plane, depth limit)
 
 # traversal ids (handle.closest_mode / handle.any_mode)
 TRAV_STACKLESS = wp.constant(0)
@@ -62,6 +63,12 @@ class BvhHandle:
 
 
 @wp.func
+def centroid(lo: wp.vec3, hi: wp.vec3) -> wp.vec3:
+    # box centre: the one formula for binning and for side decisions (bit-identical bins)
+    return (lo + hi) * 0.5
+
+
+@wp.func
 def half_area(lo: wp.vec3, hi: wp.vec3) -> float:
     d = hi - lo
     return d[0] * d[1] + d[1] * d[2] + d[2] * d[0]
@@ -69,8 +76,8 @@ def half_area(lo: wp.vec3, hi: wp.vec3) -> float:
 
 @wp.func
 def bin_of(x: float, clo: float, scale: float, nbins: int) -> int:
-    # scale is finite (extent > 1e-30), so (x - clo) * scale is finite and >= 0
-    return wp.min(int((x - clo) * scale), nbins - 1)
+    # scale is finite (extent > 1e-30), so (x - clo) * scale is finite; clamped both ways for safety
+    return wp.max(0, wp.min(int((x - clo) * scale), nbins - 1))
 
 
 @wp.func
@@ -101,8 +108,7 @@ def prim_bounds(verts: wp.array(dtype=wp.vec3), tri_lo: wp.array(dtype=wp.vec3),
     c = verts[3 * i + 2]
     lo = wp.min(wp.min(a, b), c)
     hi = wp.max(wp.max(a, b), c)
-    # box centre, not vertex mean: bit-identical in every kernel that recomputes a bin
-    ce = (lo + hi) * 0.5
+    ce = centroid(lo, hi)
     tri_lo[i] = lo
     tri_hi[i] = hi
     cent[i] = ce
@@ -132,21 +138,45 @@ def copy_int(src: wp.array(dtype=int), dst: wp.array(dtype=int), offset: int):
 
 
 @wp.kernel
+def gather_slots(lists: wp.array(dtype=int), tri_lo: wp.array(dtype=wp.vec3), tri_hi: wp.array(dtype=wp.vec3),
+                 slo: wp.array(dtype=wp.vec3), shi: wp.array(dtype=wp.vec3)):
+    """Slot boxes travel with the lists: the level passes then read memory in order, not by prim."""
+    j = wp.tid()
+    p = lists[j]
+    slo[j] = tri_lo[p]
+    shi[j] = tri_hi[p]
+
+
+@wp.func
+def write_eval(k: int, cost: float, axis: int, nleft: int, sbin: int, llo: wp.vec3, lhi: wp.vec3, rlo: wp.vec3,
+               rhi: wp.vec3, e_cost: wp.array(dtype=float), e_axis: wp.array(dtype=int),
+               e_nleft: wp.array(dtype=int), e_bin: wp.array(dtype=int), e_box: wp.array(dtype=wp.vec3)):
+    e_cost[k] = cost
+    e_axis[k] = axis
+    e_nleft[k] = nleft
+    e_bin[k] = sbin
+    e_box[4 * k] = llo
+    e_box[4 * k + 1] = lhi
+    e_box[4 * k + 2] = rlo
+    e_box[4 * k + 3] = rhi
+
+
+@wp.kernel
 def eval_binned(lb: int, nbins: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
-                n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), lists: wp.array(dtype=int),
-                tri_lo: wp.array(dtype=wp.vec3), tri_hi: wp.array(dtype=wp.vec3), cent: wp.array(dtype=wp.vec3),
-                ax_cost: wp.array(dtype=float), ax_nleft: wp.array(dtype=int), ax_bin: wp.array(dtype=int)):
-    """Thread per node: bins the node's centroids on all three axes in one pass over its
-    primitives, then sweeps the planes between bins. A node with c primitives uses min(nbins, c)
-    bins (small nodes need no more). Cost = nL * areaL + nR * areaR (normalised in split_nodes)."""
+                n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), slo: wp.array(dtype=wp.vec3),
+                shi: wp.array(dtype=wp.vec3), e_cost: wp.array(dtype=float), e_axis: wp.array(dtype=int),
+                e_nleft: wp.array(dtype=int),
+                e_bin: wp.array(dtype=int), e_box: wp.array(dtype=wp.vec3)):
+    """Thread per node: bins the centroids on all three axes in one pass over the node's
+    primitives, sweeps the planes between bins, and reports the best plane with its two child
+    boxes (exact: unions of bin boxes). A node with c primitives uses min(nbins, c) bins.
+    Cost = nL * areaL + nR * areaR (normalised in split_nodes)."""
     k = wp.tid()
     n = lb + k
-    for a in range(3):
-        ax_cost[k * 3 + a] = INF
-        ax_nleft[k * 3 + a] = 0
-        ax_bin[k * 3 + a] = -1
+    inf3 = wp.vec3(INF, INF, INF)
     c = n_count[n]
     if c <= 1:
+        write_eval(k, INF, 0, 0, -1, inf3, -inf3, inf3, -inf3, e_cost, e_axis, e_nleft, e_bin, e_box)
         return
     nb = wp.min(nbins, wp.max(c, 2))
     clo = n_clo[n]
@@ -156,14 +186,13 @@ def eval_binned(lb: int, nbins: int, n_start: wp.array(dtype=int), n_count: wp.a
     blo = BinB3()
     bhi = BinB3()
     for b in range(3 * nb):
-        blo[b] = wp.vec3(INF, INF, INF)
-        bhi[b] = wp.vec3(-INF, -INF, -INF)
+        blo[b] = inf3
+        bhi[b] = -inf3
     s = n_start[n]
     for p in range(s, s + c):
-        prim = lists[p]
-        ce = cent[prim]
-        lo = tri_lo[prim]
-        hi = tri_hi[prim]
+        lo = slo[p]
+        hi = shi[p]
+        ce = centroid(lo, hi)
         for a in range(3):
             b = a * nb + bin_of(ce[a], clo[a], scale[a], nb)
             cnt[b] = cnt[b] + 1
@@ -171,13 +200,17 @@ def eval_binned(lb: int, nbins: int, n_start: wp.array(dtype=int), n_count: wp.a
             bhi[b] = wp.max(bhi[b], hi)
     lar = BinF()
     lcn = BinI()
+    best = INF
+    best_a = int(0)
+    best_b = int(-1)
+    best_nl = int(0)
     for a in range(3):
         if scale[a] == 0.0:
             continue  # all centroids on one plane: no bin split on this axis
         o = a * nb
         # left sweep: area and count of bins [0, b]
-        alo = wp.vec3(INF, INF, INF)
-        ahi = wp.vec3(-INF, -INF, -INF)
+        alo = inf3
+        ahi = -inf3
         acc = int(0)
         for b in range(nb - 1):
             acc += cnt[o + b]
@@ -188,11 +221,8 @@ def eval_binned(lb: int, nbins: int, n_start: wp.array(dtype=int), n_count: wp.a
             if acc > 0:
                 lar[b] = half_area(alo, ahi)
         # right sweep evaluates the plane between bins b-1 and b
-        best = INF
-        best_b = int(-1)
-        best_nl = int(0)
-        alo = wp.vec3(INF, INF, INF)
-        ahi = wp.vec3(-INF, -INF, -INF)
+        alo = inf3
+        ahi = -inf3
         acc = int(0)
         for i in range(nb - 1):
             b = nb - 1 - i
@@ -204,109 +234,124 @@ def eval_binned(lb: int, nbins: int, n_start: wp.array(dtype=int), n_count: wp.a
                 cost = lar[b - 1] * float(nl) + half_area(alo, ahi) * float(acc)
                 if cost < best:
                     best = cost
+                    best_a = a
                     best_b = b - 1
                     best_nl = nl
-        ax_cost[k * 3 + a] = best
-        ax_nleft[k * 3 + a] = best_nl
-        ax_bin[k * 3 + a] = best_b
+    llo = inf3
+    lhi = -inf3
+    rlo = inf3
+    rhi = -inf3
+    if best_b >= 0:
+        o = best_a * nb
+        for b in range(nb):
+            if b <= best_b:
+                llo = wp.min(llo, blo[o + b])
+                lhi = wp.max(lhi, bhi[o + b])
+            else:
+                rlo = wp.min(rlo, blo[o + b])
+                rhi = wp.max(rhi, bhi[o + b])
+    write_eval(k, best, best_a, best_nl, best_b, llo, lhi, rlo, rhi, e_cost, e_axis, e_nleft, e_bin, e_box)
+
+
+@wp.func
+def range_box(slo: wp.array(dtype=wp.vec3), shi: wp.array(dtype=wp.vec3), begin: int, end: int):
+    lo = wp.vec3(INF, INF, INF)
+    hi = wp.vec3(-INF, -INF, -INF)
+    for p in range(begin, end):
+        lo = wp.min(lo, slo[p])
+        hi = wp.max(hi, shi[p])
+    return lo, hi
 
 
 @wp.kernel
 def eval_sweep(lb: int, num: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
-               lists: wp.array(dtype=int), tri_lo: wp.array(dtype=wp.vec3), tri_hi: wp.array(dtype=wp.vec3),
-               right_area: wp.array(dtype=float), ax_cost: wp.array(dtype=float), ax_nleft: wp.array(dtype=int),
-               ax_bin: wp.array(dtype=int)):
-    """Thread (node, axis): the plane sweep over the node's centroid-sorted list on that axis.
-    right_area[axis * num + p] holds the area of slots [p, end) from the right-to-left pass."""
-    k, axis = wp.tid()
+               slo: wp.array(dtype=wp.vec3), shi: wp.array(dtype=wp.vec3), right_area: wp.array(dtype=float), e_cost: wp.array(dtype=float), e_axis: wp.array(dtype=int),
+               e_nleft: wp.array(dtype=int), e_bin: wp.array(dtype=int), e_box: wp.array(dtype=wp.vec3)):
+    """Thread per node: the plane sweep over the node's centroid-sorted list on each axis (every
+    object boundary is a candidate: exact SAH). right_area[axis * num + p] holds the area of slots
+    [p, end) from the right-to-left pass."""
+    k = wp.tid()
     n = lb + k
-    out = k * 3 + axis
-    ax_cost[out] = INF
-    ax_nleft[out] = 0
-    ax_bin[out] = -1
+    inf3 = wp.vec3(INF, INF, INF)
     c = n_count[n]
     if c <= 1:
+        write_eval(k, INF, 0, 0, -1, inf3, -inf3, inf3, -inf3, e_cost, e_axis, e_nleft, e_bin, e_box)
         return
     s = n_start[n]
-    base = axis * num
-    alo = wp.vec3(INF, INF, INF)
-    ahi = wp.vec3(-INF, -INF, -INF)
-    for i in range(c):
-        p = s + c - 1 - i
-        prim = lists[base + p]
-        alo = wp.min(alo, tri_lo[prim])
-        ahi = wp.max(ahi, tri_hi[prim])
-        right_area[base + p] = half_area(alo, ahi)
     best = INF
+    best_a = int(0)
     best_nl = int(0)
-    alo = wp.vec3(INF, INF, INF)
-    ahi = wp.vec3(-INF, -INF, -INF)
-    for i in range(1, c):
-        prim = lists[base + s + i - 1]
-        alo = wp.min(alo, tri_lo[prim])
-        ahi = wp.max(ahi, tri_hi[prim])
-        cost = half_area(alo, ahi) * float(i) + right_area[base + s + i] * float(c - i)
-        # ties go to the more balanced split (identical boxes would otherwise peel one at a time)
-        if cost < best or (cost == best and wp.abs(2 * i - c) < wp.abs(2 * best_nl - c)):
-            best = cost
-            best_nl = i
-    ax_cost[out] = best
-    ax_nleft[out] = best_nl
+    for axis in range(3):
+        base = axis * num
+        alo = inf3
+        ahi = -inf3
+        for i in range(c):
+            p = s + c - 1 - i
+            alo = wp.min(alo, slo[base + p])
+            ahi = wp.max(ahi, shi[base + p])
+            right_area[base + p] = half_area(alo, ahi)
+        alo = inf3
+        ahi = -inf3
+        for i in range(1, c):
+            alo = wp.min(alo, slo[base + s + i - 1])
+            ahi = wp.max(ahi, shi[base + s + i - 1])
+            cost = half_area(alo, ahi) * float(i) + right_area[base + s + i] * float(c - i)
+            # ties go to the more balanced split (identical boxes would otherwise peel one at a time)
+            if cost < best or (cost == best and axis == best_a and wp.abs(2 * i - c) < wp.abs(2 * best_nl - c)):
+                best = cost
+                best_a = axis
+                best_nl = i
+    base = best_a * num
+    lb_ = range_box(slo, shi, base + s, base + s + best_nl)
+    rb_ = range_box(slo, shi, base + s + best_nl, base + s + c)
+    write_eval(k, best, best_a, best_nl, -1, lb_[0], lb_[1], rb_[0], rb_[1], e_cost, e_axis, e_nleft, e_bin, e_box)
 
 
 @wp.kernel
 def eval_median(lb: int, num: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
-                n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), lists: wp.array(dtype=int),
-                tri_lo: wp.array(dtype=wp.vec3), tri_hi: wp.array(dtype=wp.vec3), ax_cost: wp.array(dtype=float),
-                ax_nleft: wp.array(dtype=int), ax_bin: wp.array(dtype=int)):
-    """Thread (node, axis): the centroid median on the longest centroid axis, with its SAH cost
-    (for the stopping rule); other axes report no split."""
-    k, axis = wp.tid()
+                n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), slo: wp.array(dtype=wp.vec3),
+                shi: wp.array(dtype=wp.vec3), e_cost: wp.array(dtype=float),
+                e_axis: wp.array(dtype=int), e_nleft: wp.array(dtype=int), e_bin: wp.array(dtype=int),
+                e_box: wp.array(dtype=wp.vec3)):
+    """Thread per node: the centroid median on the longest centroid axis, with its SAH cost (for
+    the stopping rule) and child boxes."""
+    k = wp.tid()
     n = lb + k
-    out = k * 3 + axis
-    ax_cost[out] = INF
-    ax_nleft[out] = 0
-    ax_bin[out] = -1
+    inf3 = wp.vec3(INF, INF, INF)
     c = n_count[n]
     if c <= 1:
+        write_eval(k, INF, 0, 0, -1, inf3, -inf3, inf3, -inf3, e_cost, e_axis, e_nleft, e_bin, e_box)
         return
-    ext = n_chi[n] - n_clo[n]
-    longest = int(0)
-    if ext[1] > ext[longest]:
-        longest = 1
-    if ext[2] > ext[longest]:
-        longest = 2
-    if axis != longest:
-        return
+    axis = longest_axis(n_chi[n] - n_clo[n])
     s = n_start[n]
     nl = c // 2
     base = axis * num
-    llo = wp.vec3(INF, INF, INF)
-    lhi = wp.vec3(-INF, -INF, -INF)
-    rlo = wp.vec3(INF, INF, INF)
-    rhi = wp.vec3(-INF, -INF, -INF)
-    for i in range(c):
-        prim = lists[base + s + i]
-        if i < nl:
-            llo = wp.min(llo, tri_lo[prim])
-            lhi = wp.max(lhi, tri_hi[prim])
-        else:
-            rlo = wp.min(rlo, tri_lo[prim])
-            rhi = wp.max(rhi, tri_hi[prim])
-    ax_cost[out] = half_area(llo, lhi) * float(nl) + half_area(rlo, rhi) * float(c - nl)
-    ax_nleft[out] = nl
+    lb_ = range_box(slo, shi, base + s, base + s + nl)
+    rb_ = range_box(slo, shi, base + s + nl, base + s + c)
+    cost = half_area(lb_[0], lb_[1]) * float(nl) + half_area(rb_[0], rb_[1]) * float(c - nl)
+    write_eval(k, cost, axis, nl, -1, lb_[0], lb_[1], rb_[0], rb_[1], e_cost, e_axis, e_nleft, e_bin, e_box)
+
+
+@wp.func
+def longest_axis(ext: wp.vec3) -> int:
+    a = int(0)
+    if ext[1] > ext[a]:
+        a = 1
+    if ext[2] > ext[a]:
+        a = 2
+    return a
 
 
 @wp.kernel
 def split_nodes(lb: int, level: int, max_depth: int, max_leaf: int, cost_ratio: float, bin_rule: int, nlists: int,
                 n_count: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3),
-                n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), ax_cost: wp.array(dtype=float),
-                ax_nleft: wp.array(dtype=int), ax_bin: wp.array(dtype=int), s_rule: wp.array(dtype=int),
-                s_axis: wp.array(dtype=int), s_nleft: wp.array(dtype=int), s_bin: wp.array(dtype=int),
-                do_split: wp.array(dtype=int)):
+                n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), e_cost: wp.array(dtype=float),
+                e_axis: wp.array(dtype=int), e_nleft: wp.array(dtype=int), e_bin: wp.array(dtype=int),
+                s_rule: wp.array(dtype=int), s_axis: wp.array(dtype=int), s_nleft: wp.array(dtype=int),
+                s_bin: wp.array(dtype=int), do_split: wp.array(dtype=int)):
     """The stopping rule (leaf cost c*Ci vs Ct + Ci*(nL*AL + nR*AR)/A, Ct = 1, Ci = cost_ratio, leaves
     at most max_leaf) and the depth guarantee: an SAH split is taken only if balanced halving can
-    still finish every child by max_depth; otherwise (or without a valid plane) split by index."""
+    still finish every child by max_depth; otherwise (or without a useful plane) halve by index."""
     k = wp.tid()
     n = lb + k
     c = n_count[n]
@@ -315,12 +360,9 @@ def split_nodes(lb: int, level: int, max_depth: int, max_leaf: int, cost_ratio: 
     nleft = int(0)
     sbin = int(-1)
     if c > 1 and not (c <= max_leaf and level >= max_depth):
-        best = INF
-        for a in range(3):
-            if ax_cost[k * 3 + a] < best:
-                best = ax_cost[k * 3 + a]
-                axis = a
-        nl = ax_nleft[k * 3 + axis]
+        best = e_cost[k]
+        nl = e_nleft[k]
+        axis = e_axis[k]
         ok = best < INF and nl > 0 and nl < c
         if ok:
             if level + 1 + depth_need(wp.max(nl, c - nl), max_leaf) > max_depth:
@@ -338,20 +380,15 @@ def split_nodes(lb: int, level: int, max_depth: int, max_leaf: int, cost_ratio: 
             nleft = nl
             if bin_rule != 0:
                 rule = RULE_BIN
-                sbin = ax_bin[k * 3 + axis]
+                sbin = e_bin[k]
             else:
                 rule = RULE_INDEX
         else:
             # fallback by index: halves in the longest centroid axis' order (any order with one list)
-            rule = RULE_INDEX
+            rule = RULE_HALVE
             nleft = c // 2
-            ext = n_chi[n] - n_clo[n]
-            axis = 0
-            if ext[1] > ext[axis]:
-                axis = 1
-            if ext[2] > ext[axis]:
-                axis = 2
-    if rule == RULE_INDEX and nlists == 1:
+            axis = longest_axis(n_chi[n] - n_clo[n])
+    if rule == RULE_HALVE and nlists == 1:
         axis = 0
     s_rule[k] = rule
     s_axis[k] = axis
@@ -367,7 +404,11 @@ def split_nodes(lb: int, level: int, max_depth: int, max_leaf: int, cost_ratio: 
 def emit_children(lb: int, le: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
                   n_child: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3),
                   n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), do_split: wp.array(dtype=int),
-                  child_off: wp.array(dtype=int), s_nleft: wp.array(dtype=int)):
+                  child_off: wp.array(dtype=int), s_rule: wp.array(dtype=int), s_nleft: wp.array(dtype=int),
+                  e_box: wp.array(dtype=wp.vec3)):
+    """Allocates the two children (adjacent) and sets their boxes from the evaluated split. Their
+    centroid bounds are the parent's clipped to the child box: conservative, which is all binning
+    needs. Halved nodes get their bounds from halve_bounds after the partition."""
     k = wp.tid()
     n = lb + k
     if do_split[k] == 0:
@@ -378,8 +419,9 @@ def emit_children(lb: int, le: int, n_start: wp.array(dtype=int), n_count: wp.ar
     s = n_start[n]
     c = n_count[n]
     nl = s_nleft[k]
-    empty_lo = wp.vec3(INF, INF, INF)
-    empty_hi = wp.vec3(-INF, -INF, -INF)
+    halve = s_rule[k] == RULE_HALVE
+    clo = n_clo[n]
+    chi = n_chi[n]
     for j in range(2):
         m = left + j
         if j == 0:
@@ -389,10 +431,45 @@ def emit_children(lb: int, le: int, n_start: wp.array(dtype=int), n_count: wp.ar
             n_start[m] = s + nl
             n_count[m] = c - nl
         n_child[m] = -1
-        n_lo[m] = empty_lo
-        n_hi[m] = empty_hi
-        n_clo[m] = empty_lo
-        n_chi[m] = empty_hi
+        if halve:
+            n_lo[m] = wp.vec3(INF, INF, INF)
+            n_hi[m] = wp.vec3(-INF, -INF, -INF)
+        else:
+            lo = e_box[4 * k + 2 * j]
+            hi = e_box[4 * k + 2 * j + 1]
+            n_lo[m] = lo
+            n_hi[m] = hi
+            n_clo[m] = wp.max(clo, lo)
+            n_chi[m] = wp.min(chi, hi)
+
+
+@wp.kernel
+def halve_bounds(lb: int, le: int, s_rule: wp.array(dtype=int), n_child: wp.array(dtype=int),
+                 n_start: wp.array(dtype=int), n_count: wp.array(dtype=int), slo: wp.array(dtype=wp.vec3),
+                 shi: wp.array(dtype=wp.vec3), n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3), n_clo: wp.array(dtype=wp.vec3),
+                 n_chi: wp.array(dtype=wp.vec3)):
+    """Exact bounds of the children of halved nodes (the rare fallback), from the partitioned list."""
+    k = wp.tid()
+    if s_rule[k] != RULE_HALVE:
+        return
+    left = n_child[lb + k]
+    for j in range(2):
+        m = left + j
+        lo = wp.vec3(INF, INF, INF)
+        hi = wp.vec3(-INF, -INF, -INF)
+        clo = wp.vec3(INF, INF, INF)
+        chi = wp.vec3(-INF, -INF, -INF)
+        s = n_start[m]
+        for p in range(s, s + n_count[m]):
+            lo = wp.min(lo, slo[p])
+            hi = wp.max(hi, shi[p])
+            ce = centroid(slo[p], shi[p])
+            clo = wp.min(clo, ce)
+            chi = wp.max(chi, ce)
+        n_lo[m] = lo
+        n_hi[m] = hi
+        n_clo[m] = clo
+        n_chi[m] = chi
 
 
 @wp.func
@@ -432,10 +509,10 @@ def side_rule(k: int, n: int, nbins: int, n_start: wp.array(dtype=int), n_count:
 
 
 @wp.func
-def side_of(r: SideRule, p: int, prim: int, cent: wp.array(dtype=wp.vec3)) -> int:
-    """1 if the primitive in slot p (of the rule's list) goes left."""
+def side_of(r: SideRule, p: int, lo: wp.vec3, hi: wp.vec3) -> int:
+    """1 if the primitive in slot p (of the rule's list, with box lo, hi) goes left."""
     if r.rule == RULE_BIN:
-        if bin_of(cent[prim][r.axis], r.clo, r.scale, r.nb) <= r.sbin:
+        if bin_of(centroid(lo, hi)[r.axis], r.clo, r.scale, r.nb) <= r.sbin:
             return 1
         return 0
     if p - r.start < r.nleft:
@@ -447,8 +524,8 @@ def side_of(r: SideRule, p: int, prim: int, cent: wp.array(dtype=wp.vec3)) -> in
 def mark_sides(lb: int, num: int, nbins: int, nslices: int, n_start: wp.array(dtype=int),
                n_count: wp.array(dtype=int), n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3),
                s_rule: wp.array(dtype=int), s_axis: wp.array(dtype=int), s_nleft: wp.array(dtype=int),
-               s_bin: wp.array(dtype=int), lists: wp.array(dtype=int), cent: wp.array(dtype=wp.vec3),
-               side: wp.array(dtype=int)):
+               s_bin: wp.array(dtype=int), lists: wp.array(dtype=int), slo: wp.array(dtype=wp.vec3),
+               shi: wp.array(dtype=wp.vec3), side: wp.array(dtype=int)):
     """Thread (node, slice), three lists: side[prim] from the rule on its list (the split axis'
     list for index rules), so that all three lists partition the same way."""
     t = wp.tid()
@@ -460,19 +537,19 @@ def mark_sides(lb: int, num: int, nbins: int, nslices: int, n_start: wp.array(dt
     r = side_rule(k, n, nbins, n_start, n_count, n_clo, n_chi, s_rule, s_axis, s_nleft, s_bin)
     rg = slice_range(r.start, n_count[n], sl, nslices)
     base = 0
-    if r.rule == RULE_INDEX:
+    if r.rule != RULE_BIN:
         base = r.axis * num
     for p in range(rg[0], rg[1]):
         prim = lists[base + p]
-        side[prim] = side_of(r, p, prim, cent)
+        side[prim] = side_of(r, p, slo[base + p], shi[base + p])
 
 
 @wp.func
-def side_at(inline_side: int, r: SideRule, p: int, prim: int, cent: wp.array(dtype=wp.vec3),
+def side_at(inline_side: int, r: SideRule, p: int, prim: int, lo: wp.vec3, hi: wp.vec3,
             side: wp.array(dtype=int)) -> int:
     # one list: the rule applies to the slot directly; three lists: mark_sides stored it per prim
     if inline_side != 0:
-        return side_of(r, p, prim, cent)
+        return side_of(r, p, lo, hi)
     return side[prim]
 
 
@@ -480,8 +557,8 @@ def side_at(inline_side: int, r: SideRule, p: int, prim: int, cent: wp.array(dty
 def count_left(lb: int, base: int, nbins: int, nslices: int, inline_side: int, n_start: wp.array(dtype=int),
                n_count: wp.array(dtype=int), n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3),
                s_rule: wp.array(dtype=int), s_axis: wp.array(dtype=int), s_nleft: wp.array(dtype=int),
-               s_bin: wp.array(dtype=int), lists: wp.array(dtype=int), cent: wp.array(dtype=wp.vec3),
-               side: wp.array(dtype=int), slice_left: wp.array(dtype=int)):
+               s_bin: wp.array(dtype=int), lists: wp.array(dtype=int), slo: wp.array(dtype=wp.vec3),
+               shi: wp.array(dtype=wp.vec3), side: wp.array(dtype=int), slice_left: wp.array(dtype=int)):
     t = wp.tid()
     k = t // nslices
     sl = t - k * nslices
@@ -493,23 +570,21 @@ def count_left(lb: int, base: int, nbins: int, nslices: int, inline_side: int, n
     rg = slice_range(r.start, n_count[n], sl, nslices)
     acc = int(0)
     for p in range(rg[0], rg[1]):
-        acc += side_at(inline_side, r, p, lists[base + p], cent, side)
+        acc += side_at(inline_side, r, p, lists[base + p], slo[base + p], shi[base + p], side)
     slice_left[t] = acc
 
 
 @wp.kernel
-def scatter_sides(lb: int, base: int, nbins: int, nslices: int, inline_side: int, update_bounds: int,
-                  n_start: wp.array(dtype=int), n_count: wp.array(dtype=int), n_child: wp.array(dtype=int),
-                  s_rule: wp.array(dtype=int), s_axis: wp.array(dtype=int), s_nleft: wp.array(dtype=int),
-                  s_bin: wp.array(dtype=int), slice_off: wp.array(dtype=int), lists: wp.array(dtype=int),
-                  side: wp.array(dtype=int), out: wp.array(dtype=int), tri_lo: wp.array(dtype=wp.vec3),
-                  tri_hi: wp.array(dtype=wp.vec3), cent: wp.array(dtype=wp.vec3), n_lo: wp.array(dtype=wp.vec3),
-                  n_hi: wp.array(dtype=wp.vec3), n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3)):
+def scatter_sides(lb: int, base: int, nbins: int, nslices: int, inline_side: int, n_start: wp.array(dtype=int),
+                  n_count: wp.array(dtype=int), n_child: wp.array(dtype=int), n_clo: wp.array(dtype=wp.vec3),
+                  n_chi: wp.array(dtype=wp.vec3), s_rule: wp.array(dtype=int), s_axis: wp.array(dtype=int),
+                  s_nleft: wp.array(dtype=int), s_bin: wp.array(dtype=int), slice_off: wp.array(dtype=int),
+                  lists: wp.array(dtype=int), slo: wp.array(dtype=wp.vec3), shi: wp.array(dtype=wp.vec3),
+                  side: wp.array(dtype=int), out: wp.array(dtype=int), out_lo: wp.array(dtype=wp.vec3),
+                  out_hi: wp.array(dtype=wp.vec3)):
     """Thread (node, slice): the stable partition from lists into out (the lists ping-pong between
     levels; a leaf's slots stay in the buffer of its level). A slice's left rank starts at its
-    exclusive scan offset within the node (slice_off; 0 with one slice); the children's bounds
-    accumulate.
-    (Reads n_clo/n_chi of the parent only, writes those of the children.)"""
+    exclusive scan offset within the node (slice_off; 0 with one slice)."""
     t = wp.tid()
     k = t // nslices
     sl = t - k * nslices
@@ -524,22 +599,19 @@ def scatter_sides(lb: int, base: int, nbins: int, nslices: int, inline_side: int
     if nslices > 1:
         lrank = slice_off[t] - slice_off[k * nslices]
     rrank = (rg[0] - s) - lrank
-    left = n_child[n]
     for p in range(rg[0], rg[1]):
         prim = lists[base + p]
-        m = left
-        if side_at(inline_side, r, p, prim, cent, side) != 0:
-            out[base + s + lrank] = prim
+        lo = slo[base + p]
+        hi = shi[base + p]
+        q = base + s + nl + rrank
+        if side_at(inline_side, r, p, prim, lo, hi, side) != 0:
+            q = base + s + lrank
             lrank += 1
         else:
-            out[base + s + nl + rrank] = prim
             rrank += 1
-            m = left + 1
-        if update_bounds != 0:
-            wp.atomic_min(n_lo, m, tri_lo[prim])
-            wp.atomic_max(n_hi, m, tri_hi[prim])
-            wp.atomic_min(n_clo, m, cent[prim])
-            wp.atomic_max(n_chi, m, cent[prim])
+        out[q] = prim
+        out_lo[q] = lo
+        out_hi[q] = hi
 
 
 # ---------------------------------------------------------------- depth-first reorder
@@ -557,13 +629,21 @@ def subtree_sizes(lb: int, n_child: wp.array(dtype=int), size: wp.array(dtype=in
 
 
 @wp.kernel
-def dfs_offsets(lb: int, n_child: wp.array(dtype=int), size: wp.array(dtype=int), dfs: wp.array(dtype=int)):
-    """One level, top-down: the left child follows its parent, the right child follows the left subtree."""
+def dfs_offsets(lb: int, n_child: wp.array(dtype=int), size: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3),
+                n_hi: wp.array(dtype=wp.vec3), dfs: wp.array(dtype=int)):
+    """One level, top-down: the first child follows its parent, the second follows the first's
+    subtree. The child with the larger surface goes first: the stackless walk visits it first, and
+    it is the likelier occluder for any-hit rays."""
     n = lb + wp.tid()
     c = n_child[n]
     if c >= 0:
-        dfs[c] = dfs[n] + 1
-        dfs[c + 1] = dfs[n] + 1 + size[c]
+        a = c
+        b = c + 1
+        if half_area(n_lo[b], n_hi[b]) > half_area(n_lo[a], n_hi[a]):
+            a = c + 1
+            b = c
+        dfs[a] = dfs[n] + 1
+        dfs[b] = dfs[n] + 1 + size[a]
 
 
 @wp.kernel
@@ -586,7 +666,7 @@ def emit_nodes(lb: int, n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.v
         for j in range(node.first, node.first + node.count):
             order[j] = level_list[j]
     else:
-        node.first = dfs[c + 1]
+        node.first = wp.max(dfs[c], dfs[c + 1])  # the second child in depth-first order
         node.count = 0
     nodes[d] = node
 

@@ -474,7 +474,12 @@ def union_count(refs: wp.array(dtype=int), a0: int, a1: int, b0: int, b1: int) -
 @wp.kernel
 def k_merge_propose(info: GridInfo, voxel_map: wp.array(dtype=int), cell_lo: wp.array(dtype=wp.vec4i),
                     cell_hi: wp.array(dtype=wp.vec4i), refs: wp.array(dtype=int), axis: int, sched: int,
-                    nxt: wp.array(dtype=int), prv: wp.array(dtype=int), ucount: wp.array(dtype=int)):
+                    pass_id: int, stamp: wp.array(dtype=int), rejpass: wp.array(dtype=wp.vec3i),
+                    nbr: wp.array(dtype=wp.vec3i), nxt: wp.array(dtype=int), prv: wp.array(dtype=int),
+                    ucount: wp.array(dtype=int)):
+    """A cell proposes to merge with its aligned successor along `axis` when the SAH cost does not
+    grow. A rejection is remembered (pass, neighbour): it is final until either cell changes, which
+    the creation stamps tell, so later passes skip re-evaluating it."""
     c = wp.tid()
     nxt[c] = -1
     l4 = cell_lo[c]
@@ -489,9 +494,19 @@ def k_merge_propose(info: GridInfo, voxel_map: wp.array(dtype=int), cell_lo: wp.
     # schedule: keep early merges across top-cell boundaries power-of-two aligned
     if (lo[axis] & ((1 << s) - 1)) == 0 and ((lo[axis] >> s) & sched) != 0:
         return
+    rp = rejpass[c]
+    nb = nbr[c]
+    if rp[axis] >= 0:
+        if stamp[nb[axis]] < rp[axis]:  # neighbour unchanged since the rejection
+            return  # same pair as when it was rejected
     q = wp.vec3i(lo[0], lo[1], lo[2])
     q[axis] = hi[axis]
     m = lookup(voxel_map, info, q)
+    # recorded now, undone below if accepted (an accepted proposer always changes this pass)
+    rp[axis] = pass_id
+    nb[axis] = m
+    rejpass[c] = rp
+    nbr[c] = nb
     ml4 = cell_lo[m]
     mh4 = cell_hi[m]
     mlo = xyz(ml4)
@@ -515,6 +530,8 @@ def k_merge_propose(info: GridInfo, voxel_map: wp.array(dtype=int), cell_lo: wp.
         return
     u = union_count(refs, l4[3], h4[3], ml4[3], mh4[3])
     if a12 * float(u + 1) <= before:
+        rp[axis] = -1
+        rejpass[c] = rp
         nxt[c] = m
         prv[m] = c  # unique writer: the aligned successor of a cell is unique
         ucount[c] = u
@@ -547,31 +564,39 @@ def k_merge_sizes(cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.
         newcount[c] = 0
     else:
         keep[c] = 1
+        newcount[c] = 0
         if partner[c] >= 0:
-            newcount[c] = ucount[c]
-        else:
-            newcount[c] = cell_hi[c][3] - cell_lo[c][3]
+            newcount[c] = ucount[c]  # only unions need new space; other cells keep their ranges
 
 
 @wp.kernel
 def k_merge_emit(cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.vec4i), refs: wp.array(dtype=int),
                  partner: wp.array(dtype=int), absorbed: wp.array(dtype=int), new_index: wp.array(dtype=int),
-                 ref_off: wp.array(dtype=int), out_lo: wp.array(dtype=wp.vec4i), out_hi: wp.array(dtype=wp.vec4i),
-                 out_refs: wp.array(dtype=int), new_id: wp.array(dtype=int)):
+                 ref_base: int, ref_off: wp.array(dtype=int), out_lo: wp.array(dtype=wp.vec4i), out_hi: wp.array(dtype=wp.vec4i),
+                 out_refs: wp.array(dtype=int), new_id: wp.array(dtype=int), pass_id: int, stamp: wp.array(dtype=int),
+                 rejpass: wp.array(dtype=wp.vec3i), nbr: wp.array(dtype=wp.vec3i), out_stamp: wp.array(dtype=int),
+                 out_rejpass: wp.array(dtype=wp.vec3i), out_nbr: wp.array(dtype=wp.vec3i)):
     c = wp.tid()
     if absorbed[c] != 0:
         return
     nid = new_index[c]
     new_id[c] = nid
-    o = ref_off[c]
+    if partner[c] < 0:
+        out_stamp[nid] = stamp[c]
+        out_rejpass[nid] = rejpass[c]
+        out_nbr[nid] = nbr[c]  # old ids: remapped by k_remap_nbr once new_id is complete
+    else:
+        out_stamp[nid] = pass_id
+        out_rejpass[nid] = wp.vec3i(-1, -1, -1)
+        out_nbr[nid] = wp.vec3i(-1, -1, -1)
+    o = ref_base + ref_off[c]
     l4 = cell_lo[c]
     h4 = cell_hi[c]
     p = partner[c]
     if p < 0:
-        for i in range(l4[3], h4[3]):
-            out_refs[o + i - l4[3]] = refs[i]
-        out_lo[nid] = wp.vec4i(l4[0], l4[1], l4[2], o)
-        out_hi[nid] = wp.vec4i(h4[0], h4[1], h4[2], o + h4[3] - l4[3])
+        # refs stay where they are in the pool (compacted once after the last pass)
+        out_lo[nid] = l4
+        out_hi[nid] = h4
         return
     new_id[p] = nid
     ml4 = cell_lo[p]
@@ -600,6 +625,35 @@ def k_merge_emit(cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.v
         k += 1
     out_lo[nid] = wp.vec4i(wp.min(l4[0], ml4[0]), wp.min(l4[1], ml4[1]), wp.min(l4[2], ml4[2]), o)
     out_hi[nid] = wp.vec4i(wp.max(h4[0], mh4[0]), wp.max(h4[1], mh4[1]), wp.max(h4[2], mh4[2]), k)
+
+
+@wp.kernel
+def k_cell_counts(cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.vec4i), counts: wp.array(dtype=int)):
+    c = wp.tid()
+    counts[c] = cell_hi[c][3] - cell_lo[c][3]
+
+
+@wp.kernel
+def k_compact_refs(cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.vec4i), refs: wp.array(dtype=int),
+                   first: wp.array(dtype=int), out_refs: wp.array(dtype=int)):
+    c = wp.tid()
+    l4 = cell_lo[c]
+    h4 = cell_hi[c]
+    o = first[c]
+    for i in range(l4[3], h4[3]):
+        out_refs[o + i - l4[3]] = refs[i]
+    cell_lo[c] = wp.vec4i(l4[0], l4[1], l4[2], o)
+    cell_hi[c] = wp.vec4i(h4[0], h4[1], h4[2], o + h4[3] - l4[3])
+
+
+@wp.kernel
+def k_remap_nbr(nbr: wp.array(dtype=wp.vec3i), new_id: wp.array(dtype=int)):
+    c = wp.tid()
+    nb = nbr[c]
+    for k in range(3):
+        if nb[k] >= 0:
+            nb[k] = new_id[nb[k]]
+    nbr[c] = nb
 
 
 @wp.kernel

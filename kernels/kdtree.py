@@ -107,6 +107,61 @@ def init_root(refs: wp.array(dtype=int), ref_node: wp.array(dtype=int)):
     ref_node[j] = 0
 
 
+@wp.func
+def clipped_bounds(a: wp.vec3, b: wp.vec3, c: wp.vec3, blo: wp.vec3, bhi: wp.vec3):
+    """Bounds of the triangle clipped to the box (Sutherland-Hodgman over the 6 planes; "perfect
+    splits"), widened by a rounding slack so that they never under-cover the true part. A
+    triangle that clips away entirely (kept by the overlap test's slack) gets its clamped box."""
+    poly = wp.empty(shape=10, dtype=wp.vec3)
+    tmp = wp.empty(shape=10, dtype=wp.vec3)
+    poly[0] = a
+    poly[1] = b
+    poly[2] = c
+    n = int(3)
+    tl = wp.min(wp.min(a, b), c)
+    th = wp.max(wp.max(a, b), c)
+    for k in range(3):
+        for side in range(2):
+            plane = blo[k]
+            sgn = float(1.0)
+            if side == 1:
+                plane = bhi[k]
+                sgn = -1.0
+            # planes the triangle's box does not cross cut nothing
+            if (side == 0 and tl[k] >= plane) or (side == 1 and th[k] <= plane) or n == 0:
+                continue
+            m = int(0)
+            for i in range(n):
+                p = poly[i]
+                q = poly[(i + 1) % n]
+                dp = (p[k] - plane) * sgn
+                dq = (q[k] - plane) * sgn
+                if dp >= 0.0:
+                    tmp[m] = p
+                    m += 1
+                if (dp >= 0.0) != (dq >= 0.0):
+                    x = p + (q - p) * (dp / (dp - dq))
+                    x[k] = plane
+                    tmp[m] = x
+                    m += 1
+            for i in range(m):
+                poly[i] = tmp[i]
+            n = m
+    if n > 0:
+        tl = poly[0]
+        th = poly[0]
+        for i in range(1, n):
+            tl = wp.min(tl, poly[i])
+            th = wp.max(th, poly[i])
+        mag = wp.max(wp.max(wp.abs(blo), wp.abs(bhi)), wp.max(wp.abs(tl), wp.abs(th)))
+        slack = (bhi - blo) * 1.0e-6 + mag * 1.0e-6
+        tl = tl - slack
+        th = th + slack
+    lo = wp.vec3(wp.clamp(tl[0], blo[0], bhi[0]), wp.clamp(tl[1], blo[1], bhi[1]), wp.clamp(tl[2], blo[2], bhi[2]))
+    hi = wp.vec3(wp.clamp(th[0], blo[0], bhi[0]), wp.clamp(th[1], blo[1], bhi[1]), wp.clamp(th[2], blo[2], bhi[2]))
+    return lo, hi
+
+
 @wp.kernel
 def ref_bounds(
     verts: wp.array(dtype=wp.vec3),
@@ -118,6 +173,7 @@ def ref_bounds(
     ref_hi: wp.array(dtype=wp.vec3),
     tight_lo: wp.array(dtype=wp.vec3),
     tight_hi: wp.array(dtype=wp.vec3),
+    clip: int,
 ):
     """Triangle bounds clipped to the node box, and the tight bounds of each node's references."""
     j = wp.tid()
@@ -130,9 +186,14 @@ def ref_bounds(
     bhi = nd_hi[i]
     tl = wp.min(wp.min(a, b), c)
     th = wp.max(wp.max(a, b), c)
-    # clamp (not intersect): a triangle kept by the overlap test's slack still gets a valid box
-    lo = wp.vec3(wp.clamp(tl[0], blo[0], bhi[0]), wp.clamp(tl[1], blo[1], bhi[1]), wp.clamp(tl[2], blo[2], bhi[2]))
-    hi = wp.vec3(wp.clamp(th[0], blo[0], bhi[0]), wp.clamp(th[1], blo[1], bhi[1]), wp.clamp(th[2], blo[2], bhi[2]))
+    lo = tl
+    hi = th
+    if clip != 0 and (tl[0] < blo[0] or tl[1] < blo[1] or tl[2] < blo[2] or th[0] > bhi[0] or th[1] > bhi[1] or th[2] > bhi[2]):
+        lo, hi = clipped_bounds(a, b, c, blo, bhi)
+    else:
+        # clamp (not intersect): a triangle kept by the overlap test's slack still gets a valid box
+        lo = wp.vec3(wp.clamp(tl[0], blo[0], bhi[0]), wp.clamp(tl[1], blo[1], bhi[1]), wp.clamp(tl[2], blo[2], bhi[2]))
+        hi = wp.vec3(wp.clamp(th[0], blo[0], bhi[0]), wp.clamp(th[1], blo[1], bhi[1]), wp.clamp(th[2], blo[2], bhi[2]))
     ref_lo[j] = lo
     ref_hi[j] = hi
     wp.atomic_min(tight_lo, i, lo)
@@ -480,6 +541,48 @@ def emit_refs(
         k = base + cnt_l[i] + scan_r[j] - scan_r[st]
         next_refs[k] = p
         next_node[k] = child_off[i] + 1
+
+
+@wp.kernel
+def subtree_sizes(words: wp.array(dtype=int), base: int, size: wp.array(dtype=int)):
+    """Bottom-up, one level at a time: nodes in the subtree of each node."""
+    n = base + wp.tid()
+    w0 = words[2 * n]
+    if node_is_leaf(w0):
+        size[n] = 1
+    else:
+        c = node_below_child(words[2 * n + 1])
+        size[n] = 1 + size[c] + size[c + 1]
+
+
+@wp.kernel
+def dfs_positions(words: wp.array(dtype=int), base: int, size: wp.array(dtype=int),
+                  pos: wp.array(dtype=int), pair: wp.array(dtype=int)):
+    """Top-down: depth-first order of sibling pairs. A node's children go to pair[n], pair[n] + 1;
+    the below child's subtree follows them, then the above child's."""
+    n = base + wp.tid()
+    w0 = words[2 * n]
+    if node_is_leaf(w0):
+        return
+    c = node_below_child(words[2 * n + 1])
+    q = pair[n]
+    pos[c] = q
+    pos[c + 1] = q + 1
+    pair[c] = q + 2
+    pair[c + 1] = q + 1 + size[c]
+
+
+@wp.kernel
+def permute_nodes(words: wp.array(dtype=int), pos: wp.array(dtype=int), pair: wp.array(dtype=int),
+                  out: wp.array(dtype=int)):
+    n = wp.tid()
+    w0 = words[2 * n]
+    p = pos[n]
+    out[2 * p] = w0
+    if node_is_leaf(w0):
+        out[2 * p + 1] = words[2 * n + 1]
+    else:
+        out[2 * p + 1] = pair[n]
 
 
 # ---------------------------------------------------------------- traversal

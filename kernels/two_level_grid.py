@@ -14,6 +14,7 @@ from .geometry import Hit, Ray, Triangles, empty_hit, intersect_triangle, make_r
 # so the rounding of the range never drops a cell that the traversal may put the hit point in
 RANGE_PAD = wp.constant(1.0e-4)
 LEAF_MAX_RES = wp.constant(255)
+SINGLE_LEAF = wp.constant(1 | (1 << 8) | (1 << 16))  # packed 1x1x1
 
 
 @wp.struct
@@ -404,31 +405,46 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
             rx = tc[1] & 255
             ry = (tc[1] >> 8) & 255
             rz = (tc[1] >> 16) & 255
-            tlo, thi = cell_box(org, cs, wp.vec3i(ix, iy, iz))
-            ls = leaf_size(cs, wp.vec3i(rx, ry, rz))
-            q = ray.o + t_enter * ray.d
-            lx = cell_index(tlo[0], float(rx) * icx, rx, q[0])
-            ly = cell_index(tlo[1], float(ry) * icy, ry, q[1])
-            lz = cell_index(tlo[2], float(rz) * icz, rz, q[2])
+            # a 1x1x1 top cell (common where few refs) needs no inner DDA: its single leaf is
+            # left at the top cell's exit (next-plane t's = t_exit end the leaf loop at once)
+            leaf = tc[0]
+            lx = int(0)
+            ly = int(0)
+            lz = int(0)
             lsx = int(1)
-            lnx = lx + 1
-            if vx < 0.0:
-                lsx = -1
-                lnx = lx
             lsy = int(1)
-            lny = ly + 1
-            if vy < 0.0:
-                lsy = -1
-                lny = ly
             lsz = int(1)
-            lnz = lz + 1
-            if vz < 0.0:
-                lsz = -1
-                lnz = lz
-            ltx = (cell_plane(tlo[0], ls[0], lnx) - ox) * vx
-            lty = (cell_plane(tlo[1], ls[1], lny) - oy) * vy
-            ltz = (cell_plane(tlo[2], ls[2], lnz) - oz) * vz
-            leaf = tc[0] + (lz * ry + ly) * rx + lx
+            lnx = int(1)
+            lny = int(1)
+            lnz = int(1)
+            ltx = t_exit
+            lty = t_exit
+            ltz = t_exit
+            tlo = org
+            ls = cs
+            if tc[1] != SINGLE_LEAF:
+                tlo, thi = cell_box(org, cs, wp.vec3i(ix, iy, iz))
+                ls = leaf_size(cs, wp.vec3i(rx, ry, rz))
+                q = ray.o + t_enter * ray.d
+                lx = cell_index(tlo[0], float(rx) * icx, rx, q[0])
+                ly = cell_index(tlo[1], float(ry) * icy, ry, q[1])
+                lz = cell_index(tlo[2], float(rz) * icz, rz, q[2])
+                lnx = lx + 1
+                if vx < 0.0:
+                    lsx = -1
+                    lnx = lx
+                lny = ly + 1
+                if vy < 0.0:
+                    lsy = -1
+                    lny = ly
+                lnz = lz + 1
+                if vz < 0.0:
+                    lsz = -1
+                    lnz = lz
+                ltx = (cell_plane(tlo[0], ls[0], lnx) - ox) * vx
+                lty = (cell_plane(tlo[1], ls[1], lny) - oy) * vy
+                ltz = (cell_plane(tlo[2], ls[2], lnz) - oz) * vz
+                leaf = tc[0] + (lz * ry + ly) * rx + lx
             lsteps = int(0)
             lmax = rx + ry + rz + 3
             while lsteps < lmax:

@@ -61,7 +61,9 @@ def make_trace_kernel(handle_type, closest_fn, any_fn):
     """One batch kernel per structure: ray i of the (sub)range calls the structure's query."""
     from .kernels.geometry import Hit  # noqa: F401  (kernel closure needs the type importable)
 
-    @wp.kernel(module="unique")
+    # fuse_fp off: FMA contraction would round the two edge functions of a shared edge differently,
+    # which breaks the watertight test (no speed difference measured on CPU).
+    @wp.kernel(module="unique", module_options={"fuse_fp": False})
     def trace_kernel(
         handle: handle_type,
         origins: wp.array(dtype=wp.vec3),

@@ -15,7 +15,7 @@ BUILDERS = ("binned_sah", "sweep_sah", "median")
 TRAVERSALS = {"stackless": 0, "ordered": 1, "heap": 2}
 # "auto": the fastest per query type, measured single-thread on the shared scenes (see the report)
 AUTO_CLOSEST = "ordered"
-AUTO_ANY = "ordered"
+AUTO_ANY = "stackless"
 NODE_BYTES = 36
 
 
@@ -39,7 +39,7 @@ class BvhAccel(Accel):
             "builder": "binned_sah",
             "traversal": "auto",  # closest and any-hit; or set any_traversal separately
             "any_traversal": None,  # None: as traversal
-            "cost_ratio": 1.0,  # intersection : traversal cost in the SAH
+            "cost_ratio": 0.5,  # intersection : traversal cost in the SAH (0.5 measured best on sponza)
             "max_leaf_size": 8,
             "bins": 16,  # per axis, binned_sah (and sweep_sah below sweep_levels)
             "sweep_levels": 64,  # sweep_sah: levels that use the exact sweep, deeper ones use bins
@@ -153,14 +153,22 @@ class BvhAccel(Accel):
                 timed("sort", wp.utils.radix_sort_pairs, keys, vals, n)
                 launch("sort", K.copy_int, n, [vals, lists, axis * n])
             del keys, vals
+        slo = wp.empty(nlists * n, dtype=wp.vec3, device=dev)
+        shi = wp.empty(nlists * n, dtype=wp.vec3, device=dev)
+        launch("lists", K.gather_slots, nlists * n, [lists, A["tri_lo"], A["tri_hi"], slo, shi])
+        other_lo = wp.empty(nlists * n, dtype=wp.vec3, device=dev)
+        other_hi = wp.empty(nlists * n, dtype=wp.vec3, device=dev)
         side = wp.zeros(n, dtype=int, device=dev)
         right_area = wp.empty(3 * n, dtype=float, device=dev) if sweep_levels > 0 else None
 
         # per-level scratch, sized for the widest level (<= n nodes)
         cap = max(1, n)
-        ax_cost = wp.empty(3 * cap, dtype=float, device=dev)
-        ax_nleft = wp.empty(3 * cap, dtype=int, device=dev)
-        ax_bin = wp.empty(3 * cap, dtype=int, device=dev)
+        e_cost = wp.empty(cap, dtype=float, device=dev)
+        e_axis = wp.empty(cap, dtype=int, device=dev)
+        e_nleft = wp.empty(cap, dtype=int, device=dev)
+        e_bin = wp.empty(cap, dtype=int, device=dev)
+        e_box = wp.empty(4 * cap, dtype=wp.vec3, device=dev)  # per node: left lo, hi, right lo, hi
+        E = [e_cost, e_axis, e_nleft, e_bin, e_box]
         s_rule = wp.empty(cap, dtype=int, device=dev)
         s_axis = wp.empty(cap, dtype=int, device=dev)
         s_nleft = wp.empty(cap, dtype=int, device=dev)
@@ -176,27 +184,26 @@ class BvhAccel(Accel):
             levels.append((lb, le))
             m = le - lb
             if level < sweep_levels:
-                launch("eval", K.eval_sweep, (m, 3), [lb, n, A["n_start"], A["n_count"], lists, A["tri_lo"],
-                                                      A["tri_hi"], right_area, ax_cost, ax_nleft, ax_bin])
+                launch("eval", K.eval_sweep, m, [lb, n, A["n_start"], A["n_count"], slo, shi, right_area] + E)
                 bin_rule = 0
             elif builder == "median":
-                launch("eval", K.eval_median, (m, 3), [lb, n, A["n_start"], A["n_count"], A["n_clo"],
-                                                       A["n_chi"], lists, A["tri_lo"], A["tri_hi"], ax_cost,
-                                                       ax_nleft, ax_bin])
+                launch("eval", K.eval_median, m, [lb, n, A["n_start"], A["n_count"], A["n_clo"], A["n_chi"], slo,
+                                                  shi] + E)
                 bin_rule = 0
             else:
-                launch("eval", K.eval_binned, m, [lb, nbins, A["n_start"], A["n_count"], A["n_clo"],
-                                                       A["n_chi"], lists, A["tri_lo"], A["tri_hi"], A["cent"],
-                                                       ax_cost, ax_nleft, ax_bin])
+                launch("eval", K.eval_binned, m, [lb, nbins, A["n_start"], A["n_count"], A["n_clo"], A["n_chi"],
+                                                  slo, shi] + E)
                 bin_rule = 1
             launch("split", K.split_nodes, m, [lb, level, max_depth, max_leaf, ratio, bin_rule, nlists,
                                                A["n_count"], A["n_lo"], A["n_hi"], A["n_clo"], A["n_chi"],
-                                               ax_cost, ax_nleft, ax_bin, s_rule, s_axis, s_nleft, s_bin, do_split])
+                                               e_cost, e_axis, e_nleft, e_bin, s_rule, s_axis, s_nleft, s_bin,
+                                               do_split])
             do_split[m:m + 1].zero_()
             timed("split", wp.utils.array_scan, do_split[:m + 1], child_off[:m + 1], inclusive=False)
             nsplit = int(child_off[m:m + 1].numpy()[0])
             launch("split", K.emit_children, m, [lb, le, A["n_start"], A["n_count"], A["n_child"], A["n_lo"],
-                                                 A["n_hi"], A["n_clo"], A["n_chi"], do_split, child_off, s_nleft])
+                                                 A["n_hi"], A["n_clo"], A["n_chi"], do_split, child_off, s_rule,
+                                                 s_nleft, e_box])
             if nsplit == 0:
                 break
             ms = m * slices
@@ -204,20 +211,23 @@ class BvhAccel(Accel):
             if not inline_side:
                 launch("partition", K.mark_sides, ms, [lb, n, nbins, slices, A["n_start"], A["n_count"],
                                                        A["n_clo"], A["n_chi"], s_rule, s_axis, s_nleft, s_bin,
-                                                       lists, A["cent"], side])
+                                                       lists, slo, shi, side])
             for li in range(nlists):
                 base = li * n
                 if slices > 1:
                     launch("partition", K.count_left, ms, [lb, base, nbins, slices, inline_side, A["n_start"],
                                                            A["n_count"], A["n_clo"], A["n_chi"], s_rule, s_axis,
-                                                           s_nleft, s_bin, lists, A["cent"], side, slice_left])
+                                                           s_nleft, s_bin, lists, slo, shi, side, slice_left])
                     timed("partition", wp.utils.array_scan, slice_left[:ms], slice_off[:ms], inclusive=False)
-                launch("partition", K.scatter_sides, ms, [lb, base, nbins, slices, inline_side, 1 if li == 0 else 0,
-                                                          A["n_start"], A["n_count"], A["n_child"], s_rule, s_axis,
-                                                          s_nleft, s_bin, slice_off, lists, side, other, A["tri_lo"],
-                                                          A["tri_hi"], A["cent"], A["n_lo"], A["n_hi"], A["n_clo"],
-                                                          A["n_chi"]])
+                launch("partition", K.scatter_sides, ms, [lb, base, nbins, slices, inline_side, A["n_start"],
+                                                          A["n_count"], A["n_child"], A["n_clo"], A["n_chi"], s_rule,
+                                                          s_axis, s_nleft, s_bin, slice_off, lists, slo, shi, side,
+                                                          other, other_lo, other_hi])
+            launch("partition", K.halve_bounds, m, [lb, le, s_rule, A["n_child"], A["n_start"], A["n_count"],
+                                                    other_lo, other_hi, A["n_lo"], A["n_hi"], A["n_clo"], A["n_chi"]])
             lists, other = other, lists
+            slo, other_lo = other_lo, slo
+            shi, other_hi = other_hi, shi
             lb, le = le, le + 2 * nsplit
             level += 1
 
@@ -232,7 +242,7 @@ class BvhAccel(Accel):
         for lb, le in reversed(levels):
             launch("dfs", K.subtree_sizes, le - lb, [lb, A["n_child"], size])
         for lb, le in levels:
-            launch("dfs", K.dfs_offsets, le - lb, [lb, A["n_child"], size, dfs])
+            launch("dfs", K.dfs_offsets, le - lb, [lb, A["n_child"], size, A["n_lo"], A["n_hi"], dfs])
         nodes = wp.empty(num_nodes, dtype=K.BvhNode, device=dev)
         order = wp.empty(n, dtype=int, device=dev)
         for level, (lb, le) in enumerate(levels):

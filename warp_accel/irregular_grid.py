@@ -379,6 +379,15 @@ class IrregularGridAccel(Accel):
         if alpha <= 0.0:
             return
         rounds = 0
+        dev = self.device
+        n = self._num_cells
+        # per-cell memory of rejected proposals (see k_merge_propose)
+        self._stamp = wp.zeros(n, dtype=int, device=dev)
+        self._rejpass = wp.full(n, wp.vec3i(-1, -1, -1), dtype=wp.vec3i, device=dev)
+        self._nbr = wp.full(n, wp.vec3i(-1, -1, -1), dtype=wp.vec3i, device=dev)
+        self._pass_id = 0
+        self._merged_any = False
+        self._pool_size = self._num_refs
         while True:
             before = self._num_cells
             sched = (1 << (rounds + 1)) - 1 if rounds <= 3 else 0
@@ -391,16 +400,32 @@ class IrregularGridAccel(Accel):
             if not (self._num_cells < alpha * before):
                 break
         self.stats["merge_rounds"] = rounds
+        self._stamp = self._rejpass = self._nbr = None
+        if self._merged_any:
+            self._compact_refs()
         self._check_ascending("merge")
+
+    def _compact_refs(self):
+        """Merge passes append unions to a growing pool; one pass lays the refs out in cell order."""
+        dev = self.device
+        n = self._num_cells
+        counts = wp.zeros(n + 1, dtype=int, device=dev)
+        self._launch(K.k_cell_counts, n, [self._cell_lo, self._cell_hi, counts])
+        first, total = _scan(counts, n)
+        refs = wp.empty(max(total, 1), dtype=int, device=dev)
+        self._launch(K.k_compact_refs, n, [self._cell_lo, self._cell_hi, self._refs, first, refs])
+        self._refs, self._num_refs = refs, total
 
     def _merge_pass(self, axis, sched):
         dev = self.device
         n = self._num_cells
+        self._pass_id += 1
+        pid = self._pass_id
         nxt = wp.empty(n, dtype=int, device=dev)
         prv = wp.full(n, -1, dtype=int, device=dev)
         ucount = wp.empty(n, dtype=int, device=dev)
         self._launch(K.k_merge_propose, n, [self.info, self._map, self._cell_lo, self._cell_hi, self._refs, axis, sched,
-                                            nxt, prv, ucount])
+                                            pid, self._stamp, self._rejpass, self._nbr, nxt, prv, ucount])
         partner = wp.full(n, -1, dtype=int, device=dev)
         absorbed = wp.zeros(n, dtype=int, device=dev)
         self._launch(K.k_merge_match, n, [nxt, prv, partner, absorbed])
@@ -410,16 +435,29 @@ class IrregularGridAccel(Accel):
         new_index, ncells = _scan(keep, n)
         if ncells == n:
             return
-        ref_off, nrefs = _scan(newcount, n)
+        ref_off, nunion = _scan(newcount, n)
         out_lo = wp.empty(ncells, dtype=wp.vec4i, device=dev)
         out_hi = wp.empty(ncells, dtype=wp.vec4i, device=dev)
-        out_refs = wp.empty(max(nrefs, 1), dtype=int, device=dev)
+        base = self._pool_size
+        self._mem_check("merge reference pool", (base + nunion) * 4 * 2)
+        out_refs = wp.empty(max(base + nunion, 1), dtype=int, device=dev)
+        if base > 0:
+            wp.copy(out_refs, self._refs, count=base)
         new_id = wp.empty(n, dtype=int, device=dev)
-        self._launch(K.k_merge_emit, n, [self._cell_lo, self._cell_hi, self._refs, partner, absorbed, new_index, ref_off,
-                                         out_lo, out_hi, out_refs, new_id])
+        out_stamp = wp.empty(ncells, dtype=int, device=dev)
+        out_rejpass = wp.empty(ncells, dtype=wp.vec3i, device=dev)
+        out_nbr = wp.empty(ncells, dtype=wp.vec3i, device=dev)
+        self._launch(K.k_merge_emit, n, [self._cell_lo, self._cell_hi, self._refs, partner, absorbed, new_index, base,
+                                         ref_off,
+                                         out_lo, out_hi, out_refs, new_id, pid, self._stamp, self._rejpass, self._nbr,
+                                         out_stamp, out_rejpass, out_nbr])
+        self._launch(K.k_remap_nbr, ncells, [out_nbr, new_id])
+        self._stamp, self._rejpass, self._nbr = out_stamp, out_rejpass, out_nbr
         self._launch(K.k_map_remap, self._map.shape[0], [self._map, new_id])
         self._cell_lo, self._cell_hi, self._refs = out_lo, out_hi, out_refs
-        self._num_cells, self._num_refs = ncells, nrefs
+        self._num_cells = ncells
+        self._pool_size = base + nunion
+        self._merged_any = True
 
     # ---- flattening
     def _flatten(self, levels):

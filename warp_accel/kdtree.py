@@ -38,7 +38,8 @@ class KdTreeAccel(Accel):
             "min_volume": 1e-9,  # small-volume stop, fraction of the root volume
             "max_depth": None,  # default round(8 + 1.3 log2 N), at most the traversal stack
             "max_ref_factor": 8.0,  # references (leaf entries) at most this many per triangle
-            "bins": 32,  # binned bound events per axis for nodes with many references
+            "bins": 32,
+            "clip": True,  # bound events from triangles clipped to the node box (else bbox)
             "traversal": "stack",  # "stack" (near/far) or "restart" (stackless kd-restart)
             "max_memory_bytes": 2**32,
         }
@@ -141,7 +142,8 @@ class KdTreeAccel(Accel):
             tight_lo = wp.full(m, wp.vec3(big, big, big), dtype=wp.vec3, device=dev)
             tight_hi = wp.full(m, wp.vec3(-big, -big, -big), dtype=wp.vec3, device=dev)
             timed("bounds", lambda: wp.launch(
-                K.ref_bounds, r, [verts, refs, ref_node, nd_lo, nd_hi, ref_lo, ref_hi, tight_lo, tight_hi], device=dev))
+                K.ref_bounds, r, [verts, refs, ref_node, nd_lo, nd_hi, ref_lo, ref_hi, tight_lo, tight_hi,
+                                 int(p("clip"))], device=dev))
 
             need = wp.zeros(m + 1, dtype=int, device=dev)
             bin_slot = wp.empty(m + 1, dtype=int, device=dev)
@@ -251,6 +253,27 @@ class KdTreeAccel(Accel):
                 off += c
 
         timed("assemble", assemble)
+
+        # depth-first layout of the sibling pairs (breadth-first order scatters a ray's path)
+        def layout():
+            size = wp.empty(node_total, dtype=int, device=dev)
+            pos = wp.zeros(node_total, dtype=int, device=dev)
+            pair = wp.empty(node_total, dtype=int, device=dev)
+            bases = np.cumsum([0] + [w.shape[0] // 2 for w in level_words])
+            for lv in reversed(range(len(level_words))):
+                wp.launch(K.subtree_sizes, int(bases[lv + 1] - bases[lv]), [all_words, int(bases[lv]), size], device=dev)
+            pair.fill_(1)  # root's children at 1, 2 (only entry 0 is read before it is written)
+            for lv in range(len(level_words)):
+                wp.launch(K.dfs_positions, int(bases[lv + 1] - bases[lv]), [all_words, int(bases[lv]), size, pos, pair],
+                          device=dev)
+            out = wp.empty_like(all_words)
+            wp.launch(K.permute_nodes, node_total, [all_words, pos, pair, out], device=dev)
+            return out
+
+        t0 = time.perf_counter()
+        all_words = layout()
+        wp.synchronize_device(dev)
+        times["layout"] = time.perf_counter() - t0
 
         h = K.KdTree()
         h.tris = tris

@@ -58,7 +58,7 @@ class UniformGridAccel(Accel):
     def _check_params(self):
         super()._check_params()
         dens = self.param("density")
-        if isinstance(dens, bool) or not isinstance(dens, (int, float)):
+        if isinstance(dens, bool) or not isinstance(dens, (int, float, np.integer, np.floating)):
             raise TypeError(f"uniform_grid: density must be a number, got {type(dens).__name__}")
         if not (math.isfinite(dens) and dens > 0.0):
             raise ValueError(f"uniform_grid: density must be a positive finite number, got {dens!r}")

@@ -174,7 +174,7 @@ def run_animation(anim, kinds, width, height, repeats, device="cpu", threads=Non
                 rec["error"] = repr(e)
                 log(f"  {kind}: build failed: {e!r}")
                 continue
-            sec = time_trace(accel, rs, threads, repeats, min)
+            sec = time_trace(accel, rs, threads, repeats, statistics.median)
             hits = rs.hits()
             if kind == "warp_mesh":
                 ref_hits = hits
@@ -192,7 +192,7 @@ def run_animation(anim, kinds, width, height, repeats, device="cpu", threads=Non
         refit.mesh.refit()
         wp.synchronize_device(dev)
         refit_s = time.perf_counter() - t0
-        sec = time_trace(refit, rs, threads, repeats, min)
+        sec = time_trace(refit, rs, threads, repeats, statistics.median)
         _record_compare(rec, rs.hits(), ref_hits, scene, rs, oracle)
         if frame > 0:
             rec["build"].append(refit_s)
@@ -223,7 +223,8 @@ def run_animation(anim, kinds, width, height, repeats, device="cpu", threads=Non
             f"{row['fps']:.1f} fps, break-even vs refit {sense} {n_star if n_star is None else round(n_star)}, "
             f"errors {rec['ours_wrong']}")
     return {"animation": anim.name, "source": anim.source, "triangles": n_tris, "frames": anim.frames,
-            "timed_frames": anim.frames - 1, "rays_per_frame": rs.n, "threads": threads, "rows": rows}
+            "timed_frames": anim.frames - 1, "rays_per_frame": rs.n, "threads": threads, "trace_repeats": repeats,
+            "rows": rows}
 
 
 def _record_compare(rec, hits, ref_hits, scene, rs, oracle):

@@ -14,12 +14,12 @@ for the test). Progress goes to stderr. Writes to --out:
   sweep_<scene>.png  grid quality sweeps, MRay/s against memory and against build time.
 
 Timing rules are benchmark.py's (kernel compile and a warm-up excluded, ratios to warp_mesh on the same
-rays in the same process), except that a trace time is the best of the repeats, not their median: on a
-shared CPU the minimum is the stable figure. Error figures come from ``wa.compare``: disagreements
+rays in the same process, median of the repeats). Error figures come from ``wa.compare``: disagreements
 with warp_mesh and the oracle-confirmed errors among them. The leak rate is measured on closed meshes
 (sphere, room): rays from inside aimed at vertices and edges must hit something; a miss is a leak."""
 
 import argparse
+import statistics
 import copy
 import json
 import math
@@ -52,7 +52,7 @@ PRESETS = {
         width=160, height=120, repeats=5, build_repeats=2, variants=True,
         tradeoff_scenes=[("sphere", {}), ("room", {})], leak_rays=16384,
         sweep_scenes=["utah_teapot", "dabrovic_sponza"], sweep_values="full",
-        dynamic=dict(frames=6, sheet_res=128, copies=16, width=256, height=192, mesh="utah_teapot.ply"),
+        dynamic=dict(frames=6, sheet_res=128, copies=16, width=256, height=192, repeats=5, mesh="utah_teapot.ply"),
     ),
     "quick": dict(
         shared=["utah_teapot", "dabrovic_sponza", "stanford_bunny"],
@@ -60,7 +60,7 @@ PRESETS = {
         width=96, height=72, repeats=3, build_repeats=1, variants=False,
         tradeoff_scenes=[("sphere", {}), ("room", {})], leak_rays=4096,
         sweep_scenes=["utah_teapot"], sweep_values="quick",
-        dynamic=dict(frames=4, sheet_res=64, copies=4, width=128, height=96, mesh="utah_teapot.ply"),
+        dynamic=dict(frames=4, sheet_res=64, copies=4, width=128, height=96, repeats=5, mesh="utah_teapot.ply"),
     ),
     "tiny": dict(
         shared=[],
@@ -68,7 +68,7 @@ PRESETS = {
         width=24, height=16, repeats=1, build_repeats=1, variants=False,
         tradeoff_scenes=[("sphere", {"subdivisions": 2})], leak_rays=512,
         sweep_scenes=[("sphere", {"subdivisions": 2})], sweep_values="tiny",
-        dynamic=dict(frames=2, sheet_res=8, copies=2, width=16, height=12, mesh="cornell_box_original.ply"),
+        dynamic=dict(frames=2, sheet_res=8, copies=2, width=16, height=12, repeats=1, mesh="cornell_box_original.ply"),
     ),
 }
 
@@ -233,7 +233,7 @@ def run_main(cfg, args, data, out, only=None):
         ns = argparse.Namespace(width=cfg["width"], height=cfg["height"], repeats=cfg["repeats"],
                                 build_repeats=1 if scene.num_triangles > 200_000 else cfg["build_repeats"],
                                 kinds=args.kinds, variants=cfg["variants"], out=out, keep_panels=True,
-                                trace_stat=min)
+                                trace_stat=statistics.median)
         res = B.bench_scene(scene, ns, args.device, inside)
         panels = res.pop("panels")
         data["rows"] += [finish_row(r, scene.name) for r in res.pop("rows")]
@@ -309,7 +309,7 @@ def run_tradeoffs(cfg, args, data):
             o, d = inside_rays(scene, cfg["leak_rays"])
             ray_sets.append(B.RaySet("inside", o, d, None, False, args.device))
         ns = argparse.Namespace(width=cfg["width"], height=cfg["height"], repeats=cfg["repeats"],
-                                build_repeats=cfg["build_repeats"], trace_stat=min)
+                                build_repeats=cfg["build_repeats"], trace_stat=statistics.median)
         # brute force is here for its triangle test's leaks, not its speed: one timed trace
         ns_bf = argparse.Namespace(**dict(vars(ns), repeats=1))
         refs, oracle, done = {}, wa.Oracle(scene), {}
@@ -376,7 +376,7 @@ def run_sweeps(cfg, args, data):
         rs = B.make_rays(scene, cfg["width"], cfg["height"], args.device, inside)
         ray_sets = [r for r in rs if r.name in ("primary", "diffuse")]
         ns = argparse.Namespace(width=cfg["width"], height=cfg["height"], repeats=cfg["repeats"],
-                                build_repeats=cfg["build_repeats"], trace_stat=min)
+                                build_repeats=cfg["build_repeats"], trace_stat=statistics.median)
         refs, oracle = {}, wa.Oracle(scene)
         pts = []
         for kind, params in [("warp_mesh", {})] + sweep_points(values):
@@ -448,7 +448,7 @@ def run_dynamic_stage(cfg, args, data):
     log(f"[report {time.perf_counter() - args.t0:.0f}s] dynamic scenes")
     kinds = args.kinds or wa.kinds()
     for anim in D.default_animations(dc["frames"], dc["sheet_res"], dc["copies"], dc["mesh"]):
-        data["dynamic"].append(D.run_animation(anim, kinds, dc["width"], dc["height"], cfg["repeats"], args.device))
+        data["dynamic"].append(D.run_animation(anim, kinds, dc["width"], dc["height"], dc["repeats"], args.device))
         save(data, args.out)
 
 
@@ -506,7 +506,7 @@ def markdown_from_json(data):
     L = []
     L.append(f"Device `{m['device']}` ({m['device_name']}), Warp {m['warp']}, commit `{m['commit']}`, "
              f"preset `{m['preset']}`, {fmt(m['resolution'][0])}x{fmt(m['resolution'][1])} primary rays, "
-             f"best of {fmt(m['repeats'])} timed traces after a warm-up (build: median of {fmt(m['build_repeats'])}), {fmt(m['elapsed_seconds'])} s in all "
+             f"median of {fmt(m['repeats'])} timed traces after a warm-up (build: median of {fmt(m['build_repeats'])}), {fmt(m['elapsed_seconds'])} s in all "
              f"({m['date']}). MRay/s with one thread and with all threads ({fmt(th)}); in brackets the ratio to "
              f"`warp_mesh` on the same rays in the same run. Errors: oracle-confirmed wrong results "
              f"(this row / `warp_mesh`) among the rays where the two disagree; max |Δt| over the rays both hit.")
@@ -625,7 +625,8 @@ def markdown_from_json(data):
               "frames, against the rebuilt `wp.Mesh`.", ""]
         for a in data["dynamic"]:
             L += [f"**{a['animation']}** ({fmt(a['triangles'])} triangles, {fmt(a['timed_frames'])} timed frames, "
-                  f"{fmt(a['rays_per_frame'])} rays per frame, {fmt(a['threads'])} threads)", "",
+                  f"{fmt(a['rays_per_frame'])} rays per frame, {fmt(a['threads'])} threads, a frame's trace the median of "
+                  f"{fmt(a['trace_repeats'])})", "",
                   "| kind | per frame | build ms | trace ms | frames/s | ns per ray | break-even rays vs refit | "
                   "errors | disagree | max abs Δt |", "|" + "---|" * 10]
             for r in a["rows"]:

@@ -12,12 +12,15 @@ import warp as wp
 
 from .geometry import INF, Hit, Ray, Triangles, empty_hit, make_ray, ray_box, ray_valid, test_prim
 
+# no gradients through a build or a query: skip the backward kernels (compile time)
+wp.set_module_options({"enable_backward": False})
+
 # Fixed local storage of the traversals. The builder bounds the depth by max_depth <= STACK_SIZE,
 # and the ordered traversal pushes at most one entry per level, so the stack never overflows.
 STACK_SIZE = wp.constant(64)
 # The heap may fill on wide rays; a full heap falls back to a stackless walk of the subtree.
 HEAP_SIZE = wp.constant(32)
-MAX_BINS = wp.constant(32)
+MAX_BINS = wp.constant(16)  # local bin storage is zeroed per node: keep it small
 
 # split rules (per node, decided by split_nodes)
 RULE_LEAF = wp.constant(0)
@@ -34,10 +37,10 @@ StackI = wp.types.vector(length=64, dtype=wp.int32)
 StackF = wp.types.vector(length=64, dtype=wp.float32)
 HeapI = wp.types.vector(length=32, dtype=wp.int32)
 HeapF = wp.types.vector(length=32, dtype=wp.float32)
-BinI = wp.types.vector(length=32, dtype=wp.int32)
-BinF = wp.types.vector(length=32, dtype=wp.float32)
-BinI3 = wp.types.vector(length=96, dtype=wp.int32)
-BinB3 = wp.types.matrix(shape=(96, 3), dtype=wp.float32)
+BinI = wp.types.vector(length=16, dtype=wp.int32)
+BinF = wp.types.vector(length=16, dtype=wp.float32)
+BinI3 = wp.types.vector(length=48, dtype=wp.int32)
+BinB3 = wp.types.matrix(shape=(48, 3), dtype=wp.float32)
 
 
 @wp.struct
@@ -86,6 +89,12 @@ def bin_scale(clo: float, chi: float, nbins: int) -> float:
     if ext > 1.0e-30:
         return float(nbins) / ext
     return 0.0
+
+
+@wp.func
+def obvious_leaf(c: int, max_leaf: int, cost_ratio: float) -> bool:
+    """Every split costs more than Ct = 1, so a leaf that costs c * Ci <= 1 needs no evaluation."""
+    return c <= max_leaf and float(c) * cost_ratio <= 1.0
 
 
 @wp.func
@@ -162,7 +171,7 @@ def write_eval(k: int, cost: float, axis: int, nleft: int, sbin: int, llo: wp.ve
 
 
 @wp.kernel
-def eval_binned(lb: int, nbins: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
+def eval_binned(lb: int, nbins: int, max_leaf: int, cost_ratio: float, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
                 n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), slo: wp.array(dtype=wp.vec3),
                 shi: wp.array(dtype=wp.vec3), e_cost: wp.array(dtype=float), e_axis: wp.array(dtype=int),
                 e_nleft: wp.array(dtype=int),
@@ -175,7 +184,7 @@ def eval_binned(lb: int, nbins: int, n_start: wp.array(dtype=int), n_count: wp.a
     n = lb + k
     inf3 = wp.vec3(INF, INF, INF)
     c = n_count[n]
-    if c <= 1:
+    if c <= 1 or obvious_leaf(c, max_leaf, cost_ratio):
         write_eval(k, INF, 0, 0, -1, inf3, -inf3, inf3, -inf3, e_cost, e_axis, e_nleft, e_bin, e_box)
         return
     nb = wp.min(nbins, wp.max(c, 2))
@@ -359,7 +368,7 @@ def split_nodes(lb: int, level: int, max_depth: int, max_leaf: int, cost_ratio: 
     axis = int(0)
     nleft = int(0)
     sbin = int(-1)
-    if c > 1 and not (c <= max_leaf and level >= max_depth):
+    if c > 1 and not (c <= max_leaf and level >= max_depth) and not obvious_leaf(c, max_leaf, cost_ratio):
         best = e_cost[k]
         nl = e_nleft[k]
         axis = e_axis[k]

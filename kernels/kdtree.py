@@ -188,7 +188,9 @@ def ref_bounds(
     th = wp.max(wp.max(a, b), c)
     lo = tl
     hi = th
-    if clip != 0 and (tl[0] < blo[0] or tl[1] < blo[1] or tl[2] < blo[2] or th[0] > bhi[0] or th[1] > bhi[1] or th[2] > bhi[2]):
+    inside = tl[0] >= blo[0] and tl[1] >= blo[1] and tl[2] >= blo[2]
+    inside = inside and th[0] <= bhi[0] and th[1] <= bhi[1] and th[2] <= bhi[2]
+    if clip != 0 and not inside:
         lo, hi = clipped_bounds(a, b, c, blo, bhi)
     else:
         # clamp (not intersect): a triangle kept by the overlap test's slack still gets a valid box

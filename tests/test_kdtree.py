@@ -70,6 +70,15 @@ def identical_triangles(n=1000):
     return wa.Scene(np.tile(v, (n, 1)), np.arange(3 * n, dtype=np.int32).reshape(n, 3), name="identical")
 
 
+_lattice = []
+
+
+def lattice_scene():
+    if not _lattice:
+        _lattice.append(lattice_quads())
+    return _lattice[0]
+
+
 @pytest.fixture(scope="module")
 def soup():
     return make_scene("soup", seed=3, n=600, size=0.2)
@@ -81,8 +90,12 @@ def room():
 
 
 # ---------------------------------------------------------------- structure
-def test_every_overlapping_triangle_is_referenced(soup):
-    accel = build_cached(soup, "kdtree")
+@pytest.mark.parametrize("clip", [False, True])
+@pytest.mark.parametrize("which", ["soup", "lattice"])
+def test_every_overlapping_triangle_is_referenced(soup, which, clip):
+    if which == "lattice":
+        soup = lattice_scene()
+    accel = build_cached(soup, "kdtree", clip=clip)
     tv = soup.tri_vertices
     leaves = accel.leaves()
     assert len(leaves) == accel.stats["leaves"]
@@ -307,10 +320,10 @@ def lattice_quads(n=6):
     return wa.Scene(np.concatenate(v), np.array(f, np.int32), name="lattice quads")
 
 
-@pytest.mark.parametrize("traversal", TRAVERSALS)
-def test_triangles_in_split_planes(traversal):
-    scene = lattice_quads()
-    accel = build_cached(scene, "kdtree", traversal=traversal)
+@pytest.mark.parametrize("traversal,clip", [("stack", False), ("restart", False), ("stack", True)])
+def test_triangles_in_split_planes(traversal, clip):
+    scene = lattice_scene()
+    accel = build_cached(scene, "kdtree", traversal=traversal, clip=clip)
     w = accel.arrays["nodes"].numpy().reshape(-1, 2)
     s = accel.arrays["nodes"].numpy().view(np.float32).reshape(-1, 2)[:, 0]
     inner = (w[:, 0] & 3) != 3
@@ -323,4 +336,4 @@ def test_triangles_in_split_planes(traversal):
     d = random_dirs(rng, n)
     d[: n // 4, 0] = 0.0  # rays inside the planes
     for any_hit in (False, True):
-        check(scene, o, d, traversal, any_hit=any_hit)
+        check(scene, o, d, traversal, any_hit=any_hit, clip=clip)

@@ -151,7 +151,7 @@ def test_dynamic(run):
     assert len(data["dynamic"]) == 2
     for a in data["dynamic"]:
         _check(a, {"animation": str, "triangles": int, "frames": int, "timed_frames": int,
-                   "rays_per_frame": int, "threads": int, "rows": list}, "dynamic")
+                   "rays_per_frame": int, "threads": int, "trace_repeats": int, "rows": list}, "dynamic")
         modes = {(r["kind"], r["mode"]) for r in a["rows"]}
         assert ("warp_mesh", "refit") in modes and ("warp_mesh", "rebuild") in modes
         assert {k for k, _ in modes} == set(wa.kinds())

@@ -191,7 +191,7 @@ class BvhAccel(Accel):
                                                   shi] + E)
                 bin_rule = 0
             else:
-                launch("eval", K.eval_binned, m, [lb, nbins, A["n_start"], A["n_count"], A["n_clo"], A["n_chi"],
+                launch("eval", K.eval_binned, m, [lb, nbins, max_leaf, ratio, A["n_start"], A["n_count"], A["n_clo"], A["n_chi"],
                                                   slo, shi] + E)
                 bin_rule = 1
             launch("split", K.split_nodes, m, [lb, level, max_depth, max_leaf, ratio, bin_rule, nlists,

@@ -54,6 +54,16 @@ def _resolution(e, density, n):
 
 @register("irregular_grid")
 class IrregularGridAccel(Accel):
+    """Parameters: ``preset`` ("default": top/second density 0.12/2.4, "paper": 0.15/3.0),
+    ``top_density`` / ``second_density`` (override the preset), ``merge_alpha`` (merge rounds go on
+    while a round keeps fewer than alpha of the cells; <= 0 disables merging), ``flatten`` and
+    ``flatten_span`` (octree levels per voxel-map node, 1..3), ``expansion_passes``,
+    ``expansion_subset_only`` (False: the more precise bbox-capped rule), ``compress`` (16-byte
+    cells where the virtual resolution allows), ``max_memory_bytes``, ``keep_stages`` (tests).
+
+    ``stats``: per-pass ``pass_seconds``; ``cells``, ``refs``, ``map_words``, ``shift`` (S),
+    ``top_dims`` (D), ``virtual_resolution`` (D * 2^S), ``cells_initial``, ``merge_rounds``, ..."""
+
     handle_type = K.IrregularGrid
     closest_fn = K.irregular_grid_closest_hit
     any_fn = K.irregular_grid_any_hit

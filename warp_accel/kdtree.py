@@ -25,6 +25,13 @@ def _scalar(a, i):
 
 @register("kdtree")
 class KdTreeAccel(Accel):
+    """SAH kd-tree (lecture cost model). Per level, in kernels: reference bounds -> binned (or, in
+    small nodes, exact) bound events -> split choice (empty-space cut-off first, SAH with an
+    empty bonus, leaf when the SAH does not pay, at max_depth or small volume) -> side flags
+    (straddlers tested against each child box) -> scans -> emit children and leaves. Then one
+    contiguous node array in depth-first order of sibling pairs. In-kernel queries:
+    ``kdtree_closest_hit(accel.handle, o, d, tmin, tmax)`` and ``kdtree_any_hit``."""
+
     handle_type = K.KdTree
     closest_fn = K.kdtree_closest_hit
     any_fn = K.kdtree_any_hit
@@ -39,7 +46,7 @@ class KdTreeAccel(Accel):
             "max_depth": None,  # default round(8 + 1.3 log2 N), at most the traversal stack
             "max_ref_factor": 8.0,  # references (leaf entries) at most this many per triangle
             "bins": 32,
-            "clip": True,  # bound events from triangles clipped to the node box (else bbox)
+            "clip": False,  # bound events of triangles clipped to the node box ("perfect splits"), else bboxes
             "traversal": "stack",  # "stack" (near/far) or "restart" (stackless kd-restart)
             "max_memory_bytes": 2**32,
         }

@@ -39,8 +39,9 @@ HeapI = wp.types.vector(length=32, dtype=wp.int32)
 HeapF = wp.types.vector(length=32, dtype=wp.float32)
 BinI = wp.types.vector(length=16, dtype=wp.int32)
 BinF = wp.types.vector(length=16, dtype=wp.float32)
-BinI3 = wp.types.vector(length=48, dtype=wp.int32)
-BinB3 = wp.types.matrix(shape=(48, 3), dtype=wp.float32)
+# bins of all three axes of two nodes (the two children binned while partitioning their parent)
+BinI6 = wp.types.vector(length=96, dtype=wp.int32)
+BinB6 = wp.types.matrix(shape=(96, 3), dtype=wp.float32)
 
 
 @wp.struct
@@ -170,43 +171,14 @@ def write_eval(k: int, cost: float, axis: int, nleft: int, sbin: int, llo: wp.ve
     e_box[4 * k + 3] = rhi
 
 
-@wp.kernel
-def eval_binned(lb: int, nbins: int, max_leaf: int, cost_ratio: float, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
-                n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), slo: wp.array(dtype=wp.vec3),
-                shi: wp.array(dtype=wp.vec3), e_cost: wp.array(dtype=float), e_axis: wp.array(dtype=int),
-                e_nleft: wp.array(dtype=int),
-                e_bin: wp.array(dtype=int), e_box: wp.array(dtype=wp.vec3)):
-    """Thread per node: bins the centroids on all three axes in one pass over the node's
-    primitives, sweeps the planes between bins, and reports the best plane with its two child
-    boxes (exact: unions of bin boxes). A node with c primitives uses min(nbins, c) bins.
+@wp.func
+def sweep_bins(kc: int, cnt: BinI6, blo: BinB6, bhi: BinB6, off: int, nb: int, scale: wp.vec3,
+               e_cost: wp.array(dtype=float), e_axis: wp.array(dtype=int), e_nleft: wp.array(dtype=int),
+               e_bin: wp.array(dtype=int), e_box: wp.array(dtype=wp.vec3)):
+    """Sweeps the planes between the bins of one node (rows off + axis * nb + bin) on each axis and
+    writes the best plane with its two child boxes (exact: unions of bin boxes) to eval slot kc.
     Cost = nL * areaL + nR * areaR (normalised in split_nodes)."""
-    k = wp.tid()
-    n = lb + k
     inf3 = wp.vec3(INF, INF, INF)
-    c = n_count[n]
-    if c <= 1 or obvious_leaf(c, max_leaf, cost_ratio):
-        write_eval(k, INF, 0, 0, -1, inf3, -inf3, inf3, -inf3, e_cost, e_axis, e_nleft, e_bin, e_box)
-        return
-    nb = wp.min(nbins, wp.max(c, 2))
-    clo = n_clo[n]
-    chi = n_chi[n]
-    scale = wp.vec3(bin_scale(clo[0], chi[0], nb), bin_scale(clo[1], chi[1], nb), bin_scale(clo[2], chi[2], nb))
-    cnt = BinI3()
-    blo = BinB3()
-    bhi = BinB3()
-    for b in range(3 * nb):
-        blo[b] = inf3
-        bhi[b] = -inf3
-    s = n_start[n]
-    for p in range(s, s + c):
-        lo = slo[p]
-        hi = shi[p]
-        ce = centroid(lo, hi)
-        for a in range(3):
-            b = a * nb + bin_of(ce[a], clo[a], scale[a], nb)
-            cnt[b] = cnt[b] + 1
-            blo[b] = wp.min(blo[b], lo)
-            bhi[b] = wp.max(bhi[b], hi)
     lar = BinF()
     lcn = BinI()
     best = INF
@@ -216,7 +188,7 @@ def eval_binned(lb: int, nbins: int, max_leaf: int, cost_ratio: float, n_start: 
     for a in range(3):
         if scale[a] == 0.0:
             continue  # all centroids on one plane: no bin split on this axis
-        o = a * nb
+        o = off + a * nb
         # left sweep: area and count of bins [0, b]
         alo = inf3
         ahi = -inf3
@@ -251,7 +223,7 @@ def eval_binned(lb: int, nbins: int, max_leaf: int, cost_ratio: float, n_start: 
     rlo = inf3
     rhi = -inf3
     if best_b >= 0:
-        o = best_a * nb
+        o = off + best_a * nb
         for b in range(nb):
             if b <= best_b:
                 llo = wp.min(llo, blo[o + b])
@@ -259,7 +231,71 @@ def eval_binned(lb: int, nbins: int, max_leaf: int, cost_ratio: float, n_start: 
             else:
                 rlo = wp.min(rlo, blo[o + b])
                 rhi = wp.max(rhi, bhi[o + b])
-    write_eval(k, best, best_a, best_nl, best_b, llo, lhi, rlo, rhi, e_cost, e_axis, e_nleft, e_bin, e_box)
+    write_eval(kc, best, best_a, best_nl, best_b, llo, lhi, rlo, rhi, e_cost, e_axis, e_nleft, e_bin, e_box)
+
+
+@wp.func
+def bin_setup(c: int, nbins: int, clo: wp.vec3, chi: wp.vec3):
+    """(bins, per-axis scale) of a node with c primitives: min(nbins, c) bins suffice."""
+    nb = wp.min(nbins, wp.max(c, 2))
+    scale = wp.vec3(bin_scale(clo[0], chi[0], nb), bin_scale(clo[1], chi[1], nb), bin_scale(clo[2], chi[2], nb))
+    return nb, scale
+
+
+@wp.func
+def eval_range(kc: int, s: int, c: int, nbins: int, clo: wp.vec3, chi: wp.vec3, slo: wp.array(dtype=wp.vec3),
+               shi: wp.array(dtype=wp.vec3), e_cost: wp.array(dtype=float), e_axis: wp.array(dtype=int),
+               e_nleft: wp.array(dtype=int), e_bin: wp.array(dtype=int), e_box: wp.array(dtype=wp.vec3)):
+    """Bins the slots [s, s + c) on all three axes in one pass, then sweeps them."""
+    inf3 = wp.vec3(INF, INF, INF)
+    st = bin_setup(c, nbins, clo, chi)
+    nb = st[0]
+    scale = st[1]
+    cnt = BinI6()
+    blo = BinB6()
+    bhi = BinB6()
+    for b in range(3 * nb):
+        blo[b] = inf3
+        bhi[b] = -inf3
+    for p in range(s, s + c):
+        lo = slo[p]
+        hi = shi[p]
+        ce = centroid(lo, hi)
+        for a in range(3):
+            b = a * nb + bin_of(ce[a], clo[a], scale[a], nb)
+            cnt[b] = cnt[b] + 1
+            blo[b] = wp.min(blo[b], lo)
+            bhi[b] = wp.max(bhi[b], hi)
+    sweep_bins(kc, cnt, blo, bhi, 0, nb, scale, e_cost, e_axis, e_nleft, e_bin, e_box)
+
+
+@wp.func
+def needs_eval(c: int, max_leaf: int, cost_ratio: float) -> bool:
+    return c > 1 and not obvious_leaf(c, max_leaf, cost_ratio)
+
+
+@wp.func
+def no_split(kc: int, e_cost: wp.array(dtype=float), e_axis: wp.array(dtype=int), e_nleft: wp.array(dtype=int),
+             e_bin: wp.array(dtype=int), e_box: wp.array(dtype=wp.vec3)):
+    inf3 = wp.vec3(INF, INF, INF)
+    write_eval(kc, INF, 0, 0, -1, inf3, -inf3, inf3, -inf3, e_cost, e_axis, e_nleft, e_bin, e_box)
+
+
+@wp.kernel
+def eval_binned(lb: int, nbins: int, max_leaf: int, cost_ratio: float, n_start: wp.array(dtype=int),
+                n_count: wp.array(dtype=int), n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3),
+                slo: wp.array(dtype=wp.vec3), shi: wp.array(dtype=wp.vec3), e_cost: wp.array(dtype=float),
+                e_axis: wp.array(dtype=int), e_nleft: wp.array(dtype=int), e_bin: wp.array(dtype=int),
+                e_box: wp.array(dtype=wp.vec3)):
+    """Thread per node: binned SAH evaluation (the root level; later levels are evaluated by
+    partition_binned while it writes the children's slots)."""
+    k = wp.tid()
+    n = lb + k
+    c = n_count[n]
+    if needs_eval(c, max_leaf, cost_ratio):
+        eval_range(k, n_start[n], c, nbins, n_clo[n], n_chi[n], slo, shi, e_cost, e_axis, e_nleft, e_bin, e_box)
+    else:
+        no_split(k, e_cost, e_axis, e_nleft, e_bin, e_box)
 
 
 @wp.func
@@ -452,16 +488,12 @@ def emit_children(lb: int, le: int, n_start: wp.array(dtype=int), n_count: wp.ar
             n_chi[m] = wp.min(chi, hi)
 
 
-@wp.kernel
-def halve_bounds(lb: int, le: int, s_rule: wp.array(dtype=int), n_child: wp.array(dtype=int),
-                 n_start: wp.array(dtype=int), n_count: wp.array(dtype=int), slo: wp.array(dtype=wp.vec3),
-                 shi: wp.array(dtype=wp.vec3), n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3), n_clo: wp.array(dtype=wp.vec3),
-                 n_chi: wp.array(dtype=wp.vec3)):
-    """Exact bounds of the children of halved nodes (the rare fallback), from the partitioned list."""
-    k = wp.tid()
-    if s_rule[k] != RULE_HALVE:
-        return
-    left = n_child[lb + k]
+@wp.func
+def halve_child_bounds(left: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
+                       slo: wp.array(dtype=wp.vec3), shi: wp.array(dtype=wp.vec3), n_lo: wp.array(dtype=wp.vec3),
+                       n_hi: wp.array(dtype=wp.vec3), n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3)):
+    """Exact bounds of the two children of a halved node (the rare fallback), from the partitioned
+    slots."""
     for j in range(2):
         m = left + j
         lo = wp.vec3(INF, INF, INF)
@@ -479,6 +511,17 @@ def halve_bounds(lb: int, le: int, s_rule: wp.array(dtype=int), n_child: wp.arra
         n_hi[m] = hi
         n_clo[m] = clo
         n_chi[m] = chi
+
+
+@wp.kernel
+def halve_bounds(lb: int, s_rule: wp.array(dtype=int), n_child: wp.array(dtype=int), n_start: wp.array(dtype=int),
+                 n_count: wp.array(dtype=int), slo: wp.array(dtype=wp.vec3), shi: wp.array(dtype=wp.vec3),
+                 n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3), n_clo: wp.array(dtype=wp.vec3),
+                 n_chi: wp.array(dtype=wp.vec3)):
+    """With several slices per node (the scatter does this itself with one)."""
+    k = wp.tid()
+    if s_rule[k] == RULE_HALVE:
+        halve_child_bounds(n_child[lb + k], n_start, n_count, slo, shi, n_lo, n_hi, n_clo, n_chi)
 
 
 @wp.func
@@ -515,6 +558,14 @@ def side_rule(k: int, n: int, nbins: int, n_start: wp.array(dtype=int), n_count:
     r.clo = n_clo[n][r.axis]
     r.scale = bin_scale(r.clo, n_chi[n][r.axis], r.nb)
     return r
+
+
+@wp.func
+def side_of_c(r: SideRule, p: int, ce: wp.vec3) -> bool:
+    """True if the primitive in slot p (of the rule's list, box centre ce) goes left."""
+    if r.rule == RULE_BIN:
+        return bin_of(ce[r.axis], r.clo, r.scale, r.nb) <= r.sbin
+    return p - r.start < r.nleft
 
 
 @wp.func
@@ -590,7 +641,7 @@ def scatter_sides(lb: int, base: int, nbins: int, nslices: int, inline_side: int
                   s_nleft: wp.array(dtype=int), s_bin: wp.array(dtype=int), slice_off: wp.array(dtype=int),
                   lists: wp.array(dtype=int), slo: wp.array(dtype=wp.vec3), shi: wp.array(dtype=wp.vec3),
                   side: wp.array(dtype=int), out: wp.array(dtype=int), out_lo: wp.array(dtype=wp.vec3),
-                  out_hi: wp.array(dtype=wp.vec3)):
+                  out_hi: wp.array(dtype=wp.vec3), n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3)):
     """Thread (node, slice): the stable partition from lists into out (the lists ping-pong between
     levels; a leaf's slots stay in the buffer of its level). A slice's left rank starts at its
     exclusive scan offset within the node (slice_off; 0 with one slice)."""
@@ -621,6 +672,108 @@ def scatter_sides(lb: int, base: int, nbins: int, nslices: int, inline_side: int
         out[q] = prim
         out_lo[q] = lo
         out_hi[q] = hi
+    if nslices == 1 and base == 0 and r.rule == RULE_HALVE:
+        halve_child_bounds(n_child[n], n_start, n_count, out_lo, out_hi, n_lo, n_hi, n_clo, n_chi)
+
+
+@wp.kernel
+def partition_binned(lb: int, nbins: int, max_leaf: int, cost_ratio: float, n_start: wp.array(dtype=int),
+                     n_count: wp.array(dtype=int), n_child: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3),
+                     n_hi: wp.array(dtype=wp.vec3), n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3),
+                     s_rule: wp.array(dtype=int), s_axis: wp.array(dtype=int), s_nleft: wp.array(dtype=int),
+                     s_bin: wp.array(dtype=int), child_off: wp.array(dtype=int), lists: wp.array(dtype=int),
+                     slo: wp.array(dtype=wp.vec3), shi: wp.array(dtype=wp.vec3), out: wp.array(dtype=int),
+                     out_lo: wp.array(dtype=wp.vec3), out_hi: wp.array(dtype=wp.vec3), e_cost: wp.array(dtype=float),
+                     e_axis: wp.array(dtype=int), e_nleft: wp.array(dtype=int), e_bin: wp.array(dtype=int),
+                     e_box: wp.array(dtype=wp.vec3)):
+    """Thread per node, one list (binned_sah on one slice): the stable partition into out, and in
+    the same pass over the primitives the binning of both children (their conservative centroid
+    bounds are known from emit_children), so the next level needs no separate evaluation pass.
+    The children's evaluations go to the next level's slots 2 * child_off + j."""
+    k = wp.tid()
+    rule = s_rule[k]
+    if rule == RULE_LEAF:
+        return
+    n = lb + k
+    r = side_rule(k, n, nbins, n_start, n_count, n_clo, n_chi, s_rule, s_axis, s_nleft, s_bin)
+    s = r.start
+    c = n_count[n]
+    nl = r.nleft
+    left = n_child[n]
+    kc = 2 * child_off[k]
+    inf3 = wp.vec3(INF, INF, INF)
+    # child j's bins are rows 48 * j + axis * nb_j + bin
+    need0 = needs_eval(nl, max_leaf, cost_ratio) and rule != RULE_HALVE
+    need1 = needs_eval(c - nl, max_leaf, cost_ratio) and rule != RULE_HALVE
+    clo0 = n_clo[left]
+    clo1 = n_clo[left + 1]
+    st0 = bin_setup(nl, nbins, clo0, n_chi[left])
+    st1 = bin_setup(c - nl, nbins, clo1, n_chi[left + 1])
+    nb0 = st0[0]
+    nb1 = st1[0]
+    sc0 = st0[1]
+    sc1 = st1[1]
+    cnt = BinI6()
+    blo = BinB6()
+    bhi = BinB6()
+    for b in range(3 * nb0):
+        blo[b] = inf3
+        bhi[b] = -inf3
+    for b in range(3 * nb1):
+        blo[48 + b] = inf3
+        bhi[48 + b] = -inf3
+    lrank = int(0)
+    rrank = int(0)
+    for p in range(s, s + c):
+        prim = lists[p]
+        lo = slo[p]
+        hi = shi[p]
+        q = int(0)
+        ce = centroid(lo, hi)
+        go_left = side_of_c(r, p, ce)
+        if go_left:
+            q = s + lrank
+            lrank += 1
+        else:
+            q = s + nl + rrank
+            rrank += 1
+        out[q] = prim
+        out_lo[q] = lo
+        out_hi[q] = hi
+        if (go_left and need0) or (not go_left and need1):
+            off = int(0)
+            nb = nb0
+            clo = clo0
+            sc = sc0
+            if not go_left:
+                off = 48
+                nb = nb1
+                clo = clo1
+                sc = sc1
+            for a in range(3):
+                b = off + a * nb + bin_of(ce[a], clo[a], sc[a], nb)
+                cnt[b] = cnt[b] + 1
+                blo[b] = wp.min(blo[b], lo)
+                bhi[b] = wp.max(bhi[b], hi)
+    if rule == RULE_HALVE:
+        # the fallback: exact child bounds first, then a second pass evaluates the children
+        halve_child_bounds(left, n_start, n_count, out_lo, out_hi, n_lo, n_hi, n_clo, n_chi)
+        for j in range(2):
+            cj = n_count[left + j]
+            if needs_eval(cj, max_leaf, cost_ratio):
+                eval_range(kc + j, n_start[left + j], cj, nbins, n_clo[left + j], n_chi[left + j], out_lo, out_hi,
+                           e_cost, e_axis, e_nleft, e_bin, e_box)
+            else:
+                no_split(kc + j, e_cost, e_axis, e_nleft, e_bin, e_box)
+        return
+    if need0:
+        sweep_bins(kc, cnt, blo, bhi, 0, nb0, sc0, e_cost, e_axis, e_nleft, e_bin, e_box)
+    else:
+        no_split(kc, e_cost, e_axis, e_nleft, e_bin, e_box)
+    if need1:
+        sweep_bins(kc + 1, cnt, blo, bhi, 48, nb1, sc1, e_cost, e_axis, e_nleft, e_bin, e_box)
+    else:
+        no_split(kc + 1, e_cost, e_axis, e_nleft, e_bin, e_box)
 
 
 # ---------------------------------------------------------------- depth-first reorder
@@ -638,30 +791,14 @@ def subtree_sizes(lb: int, n_child: wp.array(dtype=int), size: wp.array(dtype=in
 
 
 @wp.kernel
-def dfs_offsets(lb: int, n_child: wp.array(dtype=int), size: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3),
-                n_hi: wp.array(dtype=wp.vec3), dfs: wp.array(dtype=int)):
-    """One level, top-down: the first child follows its parent, the second follows the first's
-    subtree. The child with the larger surface goes first: the stackless walk visits it first, and
-    it is the likelier occluder for any-hit rays."""
-    n = lb + wp.tid()
-    c = n_child[n]
-    if c >= 0:
-        a = c
-        b = c + 1
-        if half_area(n_lo[b], n_hi[b]) > half_area(n_lo[a], n_hi[a]):
-            a = c + 1
-            b = c
-        dfs[a] = dfs[n] + 1
-        dfs[b] = dfs[n] + 1 + size[a]
-
-
-@wp.kernel
-def emit_nodes(lb: int, n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3),
-               n_start: wp.array(dtype=int), n_count: wp.array(dtype=int), n_child: wp.array(dtype=int),
-               size: wp.array(dtype=int), dfs: wp.array(dtype=int), level_list: wp.array(dtype=int),
-               nodes: wp.array(dtype=BvhNode), order: wp.array(dtype=int)):
-    """One level: the node goes to its depth-first slot; a leaf's primitives are copied from the
-    list buffer of its level into the final order."""
+def emit_level(lb: int, n_child: wp.array(dtype=int), size: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3),
+               n_hi: wp.array(dtype=wp.vec3), n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
+               dfs: wp.array(dtype=int), level_list: wp.array(dtype=int), nodes: wp.array(dtype=BvhNode),
+               order: wp.array(dtype=int)):
+    """One level, top-down (dfs of this level's nodes is set): the first child follows its parent,
+    the second follows the first's subtree, and the node goes to its depth-first slot. The child
+    with the larger surface goes first: the stackless walk visits it first, and it is the likelier
+    occluder for any-hit rays. A leaf's primitives are copied from the list buffer of its level."""
     n = lb + wp.tid()
     d = dfs[n]
     node = BvhNode()
@@ -675,7 +812,14 @@ def emit_nodes(lb: int, n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.v
         for j in range(node.first, node.first + node.count):
             order[j] = level_list[j]
     else:
-        node.first = wp.max(dfs[c], dfs[c + 1])  # the second child in depth-first order
+        a = c
+        b = c + 1
+        if half_area(n_lo[b], n_hi[b]) > half_area(n_lo[a], n_hi[a]):
+            a = c + 1
+            b = c
+        dfs[a] = d + 1
+        dfs[b] = d + 1 + size[a]
+        node.first = d + 1 + size[a]  # the second child
         node.count = 0
     nodes[d] = node
 

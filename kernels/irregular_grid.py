@@ -729,22 +729,36 @@ def k_flat_top(voxel_map: wp.array(dtype=int), depth: wp.array(dtype=int), node_
     out_map[i] = flat_word(voxel_map, depth, node_off, i, max_span)
 
 
+@wp.func
+def upper_bound(offsets: wp.array(dtype=int), n: int, x: int) -> int:
+    """First index i in [0, n] with offsets[i] > x (offsets ascending)."""
+    lo = int(0)
+    hi = n
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if offsets[mid] <= x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
 @wp.kernel
 def k_flat_fill(voxel_map: wp.array(dtype=int), depth: wp.array(dtype=int), node_off: wp.array(dtype=int),
-                start: int, max_span: int, out_map: wp.array(dtype=int)):
-    c, slot = wp.tid()
+                start: int, count: int, scanned: wp.array(dtype=int), max_span: int, out_map: wp.array(dtype=int)):
+    """One thread per output word of the level's nodes: find the node by binary search over the
+    scanned node sizes, then walk d octree steps from it."""
+    s = wp.tid()
+    c = upper_bound(scanned, count, s) - 1
+    slot = s - scanned[c]
     i = start + c
-    if span_of(voxel_map[i]) == 0:
-        return
     d = wp.min(depth[i], max_span)
-    if slot >= (1 << (3 * d)):
-        return
     cur = i
     x = int(0)
     y = int(0)
     z = int(0)
-    for s in range(d):
-        digit = (slot >> (3 * (d - 1 - s))) & 7
+    for k in range(d):
+        digit = (slot >> (3 * (d - 1 - k))) & 7
         x = (x << 1) | (digit & 1)
         y = (y << 1) | ((digit >> 1) & 1)
         z = (z << 1) | (digit >> 2)

@@ -213,6 +213,24 @@ def test_flat_scene_guard(scenes):
     assert acc.stats["cells"] < 50 * scenes["flat"].num_triangles
 
 
+@pytest.mark.parametrize("ntri", [1, 3])
+def test_tiny_scenes(ntri):
+    rng = np.random.default_rng(ntri)
+    v = rng.random((3 * ntri, 3)).astype(np.float32)
+    sc = wa.Scene(v, np.arange(3 * ntri).reshape(-1, 3))
+    acc = build(sc)
+    for key in ("build", "merge", "flatten"):
+        assert_tiles(acc, acc.stages[key])
+        assert_refs_complete(acc, acc.stages[key])
+    c = v.reshape(-1, 3, 3).mean(axis=1)
+    o = (rng.random((400, 3)) * 3 - 1).astype(np.float32)
+    d = (c[rng.integers(0, ntri, 400)] - o).astype(np.float32)
+    h = acc.trace(o, d)
+    r = wa.build(sc, "brute_force").trace(o, d)
+    assert wa.compare(h, r, sc, o, d).ours_wrong == 0
+    assert (h.prim >= 0).sum() > 300
+
+
 def test_params():
     sc = make_scene("sphere", subdivisions=1)
     with pytest.raises(TypeError):

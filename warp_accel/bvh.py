@@ -100,6 +100,8 @@ class BvhAccel(Accel):
         sweep_levels = self.param("sweep_levels") if builder == "sweep_sah" else 0
         nlists = 1 if builder == "binned_sah" else 3
         slices = self.param("slices") or (1 if dev.is_cpu else 4)
+        # one list on one slice: the partition also bins the children (one pass per level)
+        fused = builder == "binned_sah" and slices == 1
         passes = {}
 
         def timed(name, fn, *a, **kw):
@@ -190,10 +192,12 @@ class BvhAccel(Accel):
                 launch("eval", K.eval_median, m, [lb, n, A["n_start"], A["n_count"], A["n_clo"], A["n_chi"], slo,
                                                   shi] + E)
                 bin_rule = 0
-            else:
+            elif not fused or level == 0:
                 launch("eval", K.eval_binned, m, [lb, nbins, max_leaf, ratio, A["n_start"], A["n_count"], A["n_clo"], A["n_chi"],
                                                   slo, shi] + E)
                 bin_rule = 1
+            else:
+                bin_rule = 1  # evaluated by the previous level's partition_binned
             launch("split", K.split_nodes, m, [lb, level, max_depth, max_leaf, ratio, bin_rule, nlists,
                                                A["n_count"], A["n_lo"], A["n_hi"], A["n_clo"], A["n_chi"],
                                                e_cost, e_axis, e_nleft, e_bin, s_rule, s_axis, s_nleft, s_bin,
@@ -212,7 +216,12 @@ class BvhAccel(Accel):
                 launch("partition", K.mark_sides, ms, [lb, n, nbins, slices, A["n_start"], A["n_count"],
                                                        A["n_clo"], A["n_chi"], s_rule, s_axis, s_nleft, s_bin,
                                                        lists, slo, shi, side])
-            for li in range(nlists):
+            if fused:
+                launch("partition", K.partition_binned, m, [lb, nbins, max_leaf, ratio, A["n_start"], A["n_count"],
+                                                            A["n_child"], A["n_lo"], A["n_hi"], A["n_clo"],
+                                                            A["n_chi"], s_rule, s_axis, s_nleft, s_bin, child_off,
+                                                            lists, slo, shi, other, other_lo, other_hi] + E)
+            for li in range(0 if fused else nlists):
                 base = li * n
                 if slices > 1:
                     launch("partition", K.count_left, ms, [lb, base, nbins, slices, inline_side, A["n_start"],
@@ -222,9 +231,11 @@ class BvhAccel(Accel):
                 launch("partition", K.scatter_sides, ms, [lb, base, nbins, slices, inline_side, A["n_start"],
                                                           A["n_count"], A["n_child"], A["n_clo"], A["n_chi"], s_rule,
                                                           s_axis, s_nleft, s_bin, slice_off, lists, slo, shi, side,
-                                                          other, other_lo, other_hi])
-            launch("partition", K.halve_bounds, m, [lb, le, s_rule, A["n_child"], A["n_start"], A["n_count"],
-                                                    other_lo, other_hi, A["n_lo"], A["n_hi"], A["n_clo"], A["n_chi"]])
+                                                          other, other_lo, other_hi, A["n_lo"], A["n_hi"]])
+            if slices > 1 and not fused:
+                launch("partition", K.halve_bounds, m, [lb, s_rule, A["n_child"], A["n_start"], A["n_count"],
+                                                        other_lo, other_hi, A["n_lo"], A["n_hi"], A["n_clo"],
+                                                        A["n_chi"]])
             lists, other = other, lists
             slo, other_lo = other_lo, slo
             shi, other_hi = other_hi, shi
@@ -241,13 +252,11 @@ class BvhAccel(Accel):
         dfs = wp.zeros(num_nodes, dtype=int, device=dev)
         for lb, le in reversed(levels):
             launch("dfs", K.subtree_sizes, le - lb, [lb, A["n_child"], size])
-        for lb, le in levels:
-            launch("dfs", K.dfs_offsets, le - lb, [lb, A["n_child"], size, A["n_lo"], A["n_hi"], dfs])
         nodes = wp.empty(num_nodes, dtype=K.BvhNode, device=dev)
         order = wp.empty(n, dtype=int, device=dev)
         for level, (lb, le) in enumerate(levels):
-            launch("dfs", K.emit_nodes, le - lb, [lb, A["n_lo"], A["n_hi"], A["n_start"], A["n_count"],
-                                                  A["n_child"], size, dfs, bufs[level % 2], nodes, order])
+            launch("dfs", K.emit_level, le - lb, [lb, A["n_child"], size, A["n_lo"], A["n_hi"], A["n_start"],
+                                                  A["n_count"], dfs, bufs[level % 2], nodes, order])
         del bufs, lists, other
 
         # --- triangles in leaf order (one copy, in the layout of triangle_test)

@@ -482,21 +482,21 @@ class IrregularGridAccel(Accel):
         nlev = len(self._level_words)
         span = self.param("flatten_span")
         roots = list(range(0, nlev, span))
+        per_level = []
         for lv in roots:
             offset, count = self._level_words[lv]
             sizes = wp.zeros(count + 1, dtype=int, device=dev)
             self._launch(K.k_node_sizes, count, [old, depth, offset, span, sizes])
             scanned, total = _scan(sizes, count)
             self._launch(K.k_node_offsets, count, [old, offset, base, scanned, node_off])
+            per_level.append((offset, count, scanned, total))
             base += total
         self._mem_check("flattened voxel map", base * 4)
         new = wp.empty(base, dtype=int, device=dev)
         self._launch(K.k_flat_top, self._ntop, [old, depth, node_off, span, new])
-        for lv in roots:
-            offset, count = self._level_words[lv]
-            slots = 1 << (3 * min(span, nlev - 1 - lv))
-            if slots > 1:
-                self._launch(K.k_flat_fill, (count, slots), [old, depth, node_off, offset, span, new])
+        for offset, count, scanned, total in per_level:
+            if total > 0:
+                self._launch(K.k_flat_fill, total, [old, depth, node_off, offset, count, scanned, span, new])
         self._map = new
 
     # ---- expansion

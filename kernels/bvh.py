@@ -46,11 +46,27 @@ BinB6 = wp.types.matrix(shape=(96, 3), dtype=wp.float32)
 
 @wp.struct
 class BvhNode:
+    """32 bytes, two per cache line. A leaf's subtree ends at i + 1, so its skip field is free
+    to hold the primitive count; read the fields only through the accessors below."""
+
     lo: wp.vec3
     hi: wp.vec3
-    skip: int  # depth-first index after this subtree
-    first: int  # interior: right child; leaf: first primitive slot
-    count: int  # 0: interior; > 0: leaf with count primitives
+    skip: int  # interior: depth-first index after this subtree (>= 1); leaf: -count
+    first: int  # interior: right (second) child; leaf: first primitive slot
+
+
+@wp.func
+def node_count(node: BvhNode) -> int:
+    """Primitives of a leaf; 0 for an interior node."""
+    return wp.max(-node.skip, 0)
+
+
+@wp.func
+def node_skip(node: BvhNode, i: int) -> int:
+    """Where the walk continues after node i's subtree."""
+    if node.skip < 0:
+        return i + 1
+    return node.skip
 
 
 @wp.struct
@@ -388,7 +404,7 @@ def longest_axis(ext: wp.vec3) -> int:
 
 
 @wp.kernel
-def split_nodes(lb: int, level: int, max_depth: int, max_leaf: int, cost_ratio: float, bin_rule: int, nlists: int,
+def split_nodes(lb: int, m: int, level: int, max_depth: int, max_leaf: int, cost_ratio: float, bin_rule: int, nlists: int,
                 n_count: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3),
                 n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), e_cost: wp.array(dtype=float),
                 e_axis: wp.array(dtype=int), e_nleft: wp.array(dtype=int), e_bin: wp.array(dtype=int),
@@ -398,6 +414,8 @@ def split_nodes(lb: int, level: int, max_depth: int, max_leaf: int, cost_ratio: 
     at most max_leaf) and the depth guarantee: an SAH split is taken only if balanced halving can
     still finish every child by max_depth; otherwise (or without a useful plane) halve by index."""
     k = wp.tid()
+    if k == 0:
+        do_split[m] = 0  # the scan's end: the total of splits
     n = lb + k
     c = n_count[n]
     rule = RULE_LEAF
@@ -804,12 +822,11 @@ def emit_level(lb: int, n_child: wp.array(dtype=int), size: wp.array(dtype=int),
     node = BvhNode()
     node.lo = n_lo[n]
     node.hi = n_hi[n]
-    node.skip = d + size[n]
     c = n_child[n]
     if c < 0:
         node.first = n_start[n]
-        node.count = n_count[n]
-        for j in range(node.first, node.first + node.count):
+        node.skip = -n_count[n]
+        for j in range(node.first, node.first + n_count[n]):
             order[j] = level_list[j]
     else:
         a = c
@@ -820,7 +837,7 @@ def emit_level(lb: int, n_child: wp.array(dtype=int), size: wp.array(dtype=int),
         dfs[a] = d + 1
         dfs[b] = d + 1 + size[a]
         node.first = d + 1 + size[a]  # the second child
-        node.count = 0
+        node.skip = d + size[n]
     nodes[d] = node
 
 
@@ -844,9 +861,10 @@ def tree_stats(nodes: wp.array(dtype=BvhNode), cost_ratio: float, sah: wp.array(
     rel = float(1.0)
     if ar > 0.0:
         rel = a / ar
-    if n.count > 0:
-        wp.atomic_add(sah, 0, rel * cost_ratio * float(n.count))
-        wp.atomic_add(leaf_hist, n.count, 1)
+    cnt = node_count(n)
+    if cnt > 0:
+        wp.atomic_add(sah, 0, rel * cost_ratio * float(cnt))
+        wp.atomic_add(leaf_hist, cnt, 1)
     else:
         wp.atomic_add(sah, 0, rel)
 
@@ -857,7 +875,7 @@ def tree_stats(nodes: wp.array(dtype=BvhNode), cost_ratio: float, sah: wp.array(
 @wp.func
 def test_leaf(h: BvhHandle, ray: Ray, node: BvhNode, tmin: float, best: Hit, any_hit: int) -> Hit:
     out = best
-    for j in range(node.first, node.first + node.count):
+    for j in range(node.first, node.first - node.skip):
         out = test_prim(h.tris, ray, j, tmin, out)
         if any_hit != 0 and out.prim >= 0:
             return out
@@ -877,7 +895,8 @@ def finish(h: BvhHandle, best: Hit) -> Hit:
 @wp.func
 def walk_range(h: BvhHandle, ray: Ray, begin: int, end: int, tmin: float, best: Hit, any_hit: int) -> Hit:
     """Stackless skip-pointer walk over the depth-first range [begin, end) (a whole subtree): a hit
-    interior node goes to i + 1, a leaf or a missed node to its skip. Indices only grow: it ends."""
+    node goes to i + 1 (its first child, or past a leaf), a missed one to its skip. Indices only
+    grow: it ends."""
     out = best
     i = begin
     while i < end:
@@ -885,15 +904,13 @@ def walk_range(h: BvhHandle, ray: Ray, begin: int, end: int, tmin: float, best: 
         out.cost += 1
         b = ray_box(ray, node.lo, node.hi, tmin, out.t)
         if b[0] <= b[1]:
-            if node.count > 0:
+            if node.skip < 0:
                 out = test_leaf(h, ray, node, tmin, out, any_hit)
                 if any_hit != 0 and out.prim >= 0:
                     return out
-                i = node.skip
-            else:
-                i = i + 1
+            i = i + 1  # into the first child, or past a leaf
         else:
-            i = node.skip
+            i = node_skip(node, i)
     return out
 
 
@@ -925,7 +942,7 @@ def traverse_ordered(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: 
         steps += 1
         node = h.nodes[i]
         nxt = int(-1)
-        if node.count > 0:
+        if node.skip < 0:
             best = test_leaf(h, ray, node, tmin, best, any_hit)
             if any_hit != 0 and best.prim >= 0:
                 return finish(h, best)
@@ -1006,7 +1023,7 @@ def traverse_heap(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int
         if t_top > best.t:
             break
         node = h.nodes[i]
-        if node.count > 0:
+        if node.skip < 0:
             best = test_leaf(h, ray, node, tmin, best, any_hit)
             if any_hit != 0 and best.prim >= 0:
                 return finish(h, best)
@@ -1033,7 +1050,7 @@ def traverse_heap(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int
                         ht[j] = b[0]
                         hn[j] = ch
                     else:
-                        best = walk_range(h, ray, ch, cn.skip, tmin, best, any_hit)
+                        best = walk_range(h, ray, ch, node_skip(cn, ch), tmin, best, any_hit)
                         if any_hit != 0 and best.prim >= 0:
                             return finish(h, best)
     return finish(h, best)

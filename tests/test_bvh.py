@@ -28,9 +28,13 @@ def box_points(scene, rng, n, grow=0.0):
 
 
 def node_arrays(accel):
+    """(lo, hi, skip, first, count) with the leaf encoding (skip = -count) decoded."""
     nodes = accel.arrays["nodes"].numpy()
-    return (nodes["lo"], nodes["hi"], nodes["skip"].astype(np.int64), nodes["first"].astype(np.int64),
-            nodes["count"].astype(np.int64))
+    raw = nodes["skip"].astype(np.int64)
+    leaf = raw < 0
+    skip = np.where(leaf, np.arange(len(raw)) + 1, raw)
+    count = np.where(leaf, -raw, 0)
+    return nodes["lo"], nodes["hi"], skip, nodes["first"].astype(np.int64), count
 
 
 def check_invariants(accel):
@@ -57,6 +61,7 @@ def check_invariants(accel):
     # depth-first structure, walked iteratively from the root
     depth_of = np.zeros(m, np.int64)
     assert skip[0] == m
+    assert wp.types.type_size_in_bytes(K.BvhNode) == 32
     for i in range(m):
         if count[i] > 0:
             assert skip[i] == i + 1, f"leaf {i}: skip {skip[i]} != {i + 1}"
@@ -159,6 +164,20 @@ def test_degenerate_identical_and_slivers(builder, identical, slivers):
     d2 = random_dirs(rng, 500)
     for traversal in TRAVERSALS:
         assert_agrees(slivers, o2, d2, builder=builder, traversal=traversal)
+
+
+@pytest.mark.parametrize("builder", BUILDERS)
+def test_sliced_partition_same_tree(builder, soup, identical):
+    """Several partition work items per node (the GPU setting, exercised here on the CPU) give
+    the same tree as one."""
+    for scene in (soup, identical):
+        one = build_cached(scene, "bvh", builder=builder)
+        many = wa.build(scene, "bvh", builder=builder, slices=3)
+        check_invariants(many)
+        for key in ("nodes", "depth", "leaf_size_hist"):
+            assert one.stats[key] == many.stats[key]
+        assert np.array_equal(one.arrays["prim_idx"].numpy(), many.arrays["prim_idx"].numpy())
+        assert np.array_equal(one.arrays["nodes"].numpy(), many.arrays["nodes"].numpy())
 
 
 def test_depth_bound_and_params(identical, soup):

@@ -178,10 +178,8 @@ def test_precise_expansion_invariants(scenes):
         acc = build(scenes[name], expansion_subset_only=False, expansion_passes=2)
         for key in ("expand_0", "expand_1"):
             assert_refs_complete(acc, acc.stages[key])
-        sub = build(scenes[name], expansion_passes=2)
-        # the precise rule grows at least as much in total (it also accepts some non-subsets)
         vol = lambda s: np.sum(np.prod((s["cell_hi"][:, :3] - s["cell_lo"][:, :3]).astype(np.int64), axis=1))
-        assert vol(acc.stages["expand_1"]) >= vol(sub.stages["expand_0"])
+        assert vol(acc.stages["expand_1"]) > vol(acc.stages["flatten"]), "precise expansion never grew a box"
 
 
 def test_alpha_zero_is_unmerged(scenes):
@@ -269,8 +267,12 @@ VARIANTS = [dict(), dict(expansion_subset_only=False), dict(expansion_passes=0),
             dict(triangle_test="fast")]
 
 
-@pytest.mark.parametrize("params", VARIANTS, ids=lambda p: ",".join(f"{k}={v}" for k, v in p.items()) or "default")
-@pytest.mark.parametrize("name", ["sphere", "soup", "room"])
+CASES = [(n, p) for n in ("sphere", "soup", "room") for p in VARIANTS] + \
+    [(n, p) for n in ("slivers", "flat") for p in (dict(), dict(expansion_subset_only=False))]
+
+
+@pytest.mark.parametrize("name,params", CASES,
+                         ids=[f"{n}-" + (",".join(f"{k}={v}" for k, v in p.items()) or "default") for n, p in CASES])
 def test_agrees_with_brute_force(scenes, name, params):
     sc = scenes[name]
     acc = wa.build(sc, KIND, **params)
@@ -332,6 +334,28 @@ def test_negative_zero_directions(scenes):
     a = acc.trace(o, d)
     b = acc.trace(o, dneg)
     assert np.array_equal(a.prim, b.prim) and np.array_equal(a.t, b.t)
+
+
+def test_lattice_rays(scenes):
+    """Origins on voxel lattice points, diagonal and axis-parallel directions through lattice
+    points (corner and edge exits), with tmin > 0 and tiny tmax."""
+    sc = scenes["room"]
+    acc = wa.build(sc, KIND)
+    bf = wa.build(sc, "brute_force")
+    rng = np.random.default_rng(3)
+    v = np.array(acc.stats["virtual_resolution"])
+    h = np.array(acc.info.h, np.float32)
+    k = rng.integers(0, v, size=(1500, 3))
+    o = (acc._bmin + k.astype(np.float32) * h).astype(np.float32)
+    dirs = np.array([[1, 1, 1], [-1, 1, 1], [1, -1, -1], [-1, -1, -1], [1, 0, 0], [0, -1, 0], [0, 0, 1],
+                     [1, 1, 0], [0, -1, 1]], np.float32)
+    d = (dirs[rng.integers(0, len(dirs), len(o))] * h).astype(np.float32)  # voxel diagonals: lattice points
+    for tmin, tmax in ((0.0, np.inf), (3.0, np.inf), (0.0, 2.5), (1.0, 1.5)):
+        for any_hit in (False, True):
+            hh = acc.trace(o, d, tmin, tmax, any_hit=any_hit)
+            r = bf.trace(o, d, tmin, tmax, any_hit=any_hit)
+            cmp = wa.compare(hh, r, sc, o, d, tmin, tmax, any_hit=any_hit)
+            assert cmp.ours_wrong == 0, (tmin, tmax, cmp)
 
 
 @wp.kernel

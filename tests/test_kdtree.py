@@ -264,7 +264,6 @@ def test_degenerate_scenes(make, traversal):
     rng = np.random.default_rng(RNG_SEED)
     n = 1500
     o = box_points(scene, rng, n, grow=0.5)
-    lo, hi = scene.bounds
     target = box_points(scene, rng, n, grow=0.0)
     d = np.where(rng.random((n, 1)) < 0.5, target - o, random_dirs(rng, n)).astype(np.float32)
     for any_hit in (False, True):

@@ -16,7 +16,7 @@ TRAVERSALS = {"stackless": 0, "ordered": 1, "heap": 2}
 # "auto": the fastest per query type, measured single-thread on the shared scenes (see the report)
 AUTO_CLOSEST = "ordered"
 AUTO_ANY = "stackless"
-NODE_BYTES = 36
+NODE_BYTES = 32
 
 
 def _is_int(x):
@@ -115,6 +115,25 @@ class BvhAccel(Accel):
         def launch(name, kernel, dim, args):
             timed(name, wp.launch, kernel, dim, args, device=dev)
 
+        # per-level kernels are recorded once per buffer parity and replayed with the few
+        # arguments that change (packing ~25 arguments per launch dominated small scenes)
+        recorded = {}
+
+        def replay(name, kernel, dim, args, vary, parity=0):
+            t = time.perf_counter()
+            cmd = recorded.get((kernel, parity))
+            if cmd is None:
+                cmd = wp.launch(kernel, dim, args, device=dev, record_cmd=True)
+                recorded[(kernel, parity)] = cmd
+            else:
+                for i in vary:
+                    cmd.set_param_at_index(i, args[i])
+                cmd.set_dim(dim)
+            cmd.launch()
+            if not dev.is_cpu:
+                wp.synchronize_device(dev)
+            passes[name] = passes.get(name, 0.0) + time.perf_counter() - t
+
         max_nodes = max(1, 2 * n - 1)
         verts = self.scene.tri_verts_array(dev)
 
@@ -198,16 +217,15 @@ class BvhAccel(Accel):
                 bin_rule = 1
             else:
                 bin_rule = 1  # evaluated by the previous level's partition_binned
-            launch("split", K.split_nodes, m, [lb, level, max_depth, max_leaf, ratio, bin_rule, nlists,
+            replay("split", K.split_nodes, m, [lb, m, level, max_depth, max_leaf, ratio, bin_rule, nlists,
                                                A["n_count"], A["n_lo"], A["n_hi"], A["n_clo"], A["n_chi"],
                                                e_cost, e_axis, e_nleft, e_bin, s_rule, s_axis, s_nleft, s_bin,
-                                               do_split])
-            do_split[m:m + 1].zero_()
+                                               do_split], (0, 1, 2))
             timed("split", wp.utils.array_scan, do_split[:m + 1], child_off[:m + 1], inclusive=False)
             nsplit = int(child_off[m:m + 1].numpy()[0])
-            launch("split", K.emit_children, m, [lb, le, A["n_start"], A["n_count"], A["n_child"], A["n_lo"],
+            replay("split", K.emit_children, m, [lb, le, A["n_start"], A["n_count"], A["n_child"], A["n_lo"],
                                                  A["n_hi"], A["n_clo"], A["n_chi"], do_split, child_off, s_rule,
-                                                 s_nleft, e_box])
+                                                 s_nleft, e_box], (0, 1))
             if nsplit == 0:
                 break
             ms = m * slices
@@ -217,10 +235,11 @@ class BvhAccel(Accel):
                                                        A["n_clo"], A["n_chi"], s_rule, s_axis, s_nleft, s_bin,
                                                        lists, slo, shi, side])
             if fused:
-                launch("partition", K.partition_binned, m, [lb, nbins, max_leaf, ratio, A["n_start"], A["n_count"],
+                replay("partition", K.partition_binned, m, [lb, nbins, max_leaf, ratio, A["n_start"], A["n_count"],
                                                             A["n_child"], A["n_lo"], A["n_hi"], A["n_clo"],
                                                             A["n_chi"], s_rule, s_axis, s_nleft, s_bin, child_off,
-                                                            lists, slo, shi, other, other_lo, other_hi] + E)
+                                                            lists, slo, shi, other, other_lo, other_hi] + E,
+                       (0,), parity=level % 2)
             for li in range(0 if fused else nlists):
                 base = li * n
                 if slices > 1:
@@ -251,12 +270,13 @@ class BvhAccel(Accel):
         size = wp.empty(num_nodes, dtype=int, device=dev)
         dfs = wp.zeros(num_nodes, dtype=int, device=dev)
         for lb, le in reversed(levels):
-            launch("dfs", K.subtree_sizes, le - lb, [lb, A["n_child"], size])
+            replay("dfs", K.subtree_sizes, le - lb, [lb, A["n_child"], size], (0,))
         nodes = wp.empty(num_nodes, dtype=K.BvhNode, device=dev)
         order = wp.empty(n, dtype=int, device=dev)
         for level, (lb, le) in enumerate(levels):
-            launch("dfs", K.emit_level, le - lb, [lb, A["n_child"], size, A["n_lo"], A["n_hi"], A["n_start"],
-                                                  A["n_count"], dfs, bufs[level % 2], nodes, order])
+            replay("dfs", K.emit_level, le - lb, [lb, A["n_child"], size, A["n_lo"], A["n_hi"], A["n_start"],
+                                                  A["n_count"], dfs, bufs[level % 2], nodes, order], (0,),
+                   parity=level % 2)
         del bufs, lists, other
 
         # --- triangles in leaf order (one copy, in the layout of triangle_test)

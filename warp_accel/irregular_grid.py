@@ -173,7 +173,7 @@ class IrregularGridAccel(Accel):
         self._tick("merge")
         self._snapshot("merge")
         if self.param("flatten"):
-            self._flatten(levels)
+            self._flatten()
             self._tick("flatten")
             self._snapshot("flatten")
         self._expand()
@@ -192,6 +192,7 @@ class IrregularGridAccel(Accel):
             empty = wp.empty(0, dtype=wp.vec4i, device=self.device)
             h.compact, h.cells, h.cell_lo, h.cell_hi = 1, cells, empty, empty
             self.arrays["cells"] = cells
+            self._cell_lo = self._cell_hi = None  # the 32-byte cells are not kept
         else:
             h.compact, h.cells, h.cell_lo, h.cell_hi = 0, wp.empty(0, dtype=wp.vec4i, device=self.device), \
                 self._cell_lo, self._cell_hi
@@ -470,7 +471,7 @@ class IrregularGridAccel(Accel):
         self._merged_any = True
 
     # ---- flattening
-    def _flatten(self, levels):
+    def _flatten(self):
         dev = self.device
         old = self._map
         words = old.shape[0]

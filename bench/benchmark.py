@@ -31,6 +31,9 @@ from warp_accel.parallel import default_threads  # noqa: E402
 
 INTERIOR_HINTS = ("sponza", "bathroom", "kitchen", "room")
 BRUTE_FORCE_MAX_TRIS = 3000
+# non-default traversals and builders measured as extra rows
+TRAVERSAL_VARIANTS = {"kdtree": ("stack", "restart"), "bvh": ("stackless", "ordered", "heap")}
+BUILDER_VARIANTS = {"bvh": ("median", "binned_sah", "sweep_sah")}
 
 
 def log(*a):
@@ -48,6 +51,12 @@ def variants_for(kind, with_variants):
         rows.append((f"mailbox={'off' if defaults['mailbox'] else 'on'}", {"mailbox": not defaults["mailbox"]}))
     if kind in ("uniform_grid", "irregular_grid", "bvh") or kind == "brute_force":
         rows.append(("fast tri test", {"triangle_test": "fast"}))
+    for value in TRAVERSAL_VARIANTS.get(kind, ()):
+        if defaults.get("traversal") != value:
+            rows.append((f"traversal={value}", {"traversal": value}))
+    for value in BUILDER_VARIANTS.get(kind, ()):
+        if defaults.get("builder") != value:
+            rows.append((f"builder={value}", {"builder": value}))
     return rows
 
 

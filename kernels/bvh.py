@@ -1,12 +1,14 @@
 """BVH: level-by-level build kernels (median / binned SAH / sweep SAH), the depth-first reorder
 with skip (escape) indices, and three traversals (stackless skip-pointer, ordered with a small
-stack, closest-first with a small heap) behind one query interface.
+stack, closest-first with a small heap), each as closest-hit and any-hit queries on the handle.
 
 Build layout (breadth-first, while building): node n covers slots [start, start + count) of the
-primitive list(s); its children are allocated adjacently (left = child, right = child + 1), so a
-level's nodes are contiguous and sorted by start. Final layout (depth-first): node i's left child
-is i + 1, its right child is ``first``, and ``skip`` = i + subtree size (the next node when the
-subtree is done or missed)."""
+primitive list(s); its children are allocated adjacently (child, child + 1), so a level's nodes
+are contiguous and sorted by start. Each level: evaluate splits (bins or sweep), decide (cost
+model, depth bound), allocate children (scan), stable partition of the slots. Final layout
+(depth-first): node i's first child is i + 1, its second child is ``first``, and its skip index
+(i + subtree size, the next node when the subtree is done or missed) is ``skip``; a leaf's skip is
+implicitly i + 1 and its field holds -count instead."""
 
 import warp as wp
 
@@ -27,11 +29,6 @@ RULE_LEAF = wp.constant(0)
 RULE_BIN = wp.constant(1)  # left = centroid bin <= split_bin on axis
 RULE_INDEX = wp.constant(2)  # left = the first nleft slots of the axis' list (sweep, median)
 RULE_HALVE = wp.constant(3)  # as RULE_INDEX with nleft = c / 2: the fallback (no useful plane, depth limit)
-
-# traversal ids (handle.closest_mode / handle.any_mode)
-TRAV_STACKLESS = wp.constant(0)
-TRAV_ORDERED = wp.constant(1)
-TRAV_HEAP = wp.constant(2)
 
 StackI = wp.types.vector(length=64, dtype=wp.int32)
 StackF = wp.types.vector(length=64, dtype=wp.float32)
@@ -75,8 +72,6 @@ class BvhHandle:
     nodes: wp.array(dtype=BvhNode)
     prim_idx: wp.array(dtype=int)
     num_nodes: int
-    closest_mode: int
-    any_mode: int
 
 
 # ---------------------------------------------------------------- build helpers
@@ -303,8 +298,8 @@ def eval_binned(lb: int, nbins: int, max_leaf: int, cost_ratio: float, n_start: 
                 slo: wp.array(dtype=wp.vec3), shi: wp.array(dtype=wp.vec3), e_cost: wp.array(dtype=float),
                 e_axis: wp.array(dtype=int), e_nleft: wp.array(dtype=int), e_bin: wp.array(dtype=int),
                 e_box: wp.array(dtype=wp.vec3)):
-    """Thread per node: binned SAH evaluation (the root level; later levels are evaluated by
-    partition_binned while it writes the children's slots)."""
+    """Thread per node: binned SAH evaluation (with one slice only the root level: later levels
+    are evaluated by partition_binned while it writes the children's slots)."""
     k = wp.tid()
     n = lb + k
     c = n_count[n]
@@ -326,8 +321,9 @@ def range_box(slo: wp.array(dtype=wp.vec3), shi: wp.array(dtype=wp.vec3), begin:
 
 @wp.kernel
 def eval_sweep(lb: int, num: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
-               slo: wp.array(dtype=wp.vec3), shi: wp.array(dtype=wp.vec3), right_area: wp.array(dtype=float), e_cost: wp.array(dtype=float), e_axis: wp.array(dtype=int),
-               e_nleft: wp.array(dtype=int), e_bin: wp.array(dtype=int), e_box: wp.array(dtype=wp.vec3)):
+               slo: wp.array(dtype=wp.vec3), shi: wp.array(dtype=wp.vec3), right_area: wp.array(dtype=float),
+               e_cost: wp.array(dtype=float), e_axis: wp.array(dtype=int), e_nleft: wp.array(dtype=int),
+               e_bin: wp.array(dtype=int), e_box: wp.array(dtype=wp.vec3)):
     """Thread per node: the plane sweep over the node's centroid-sorted list on each axis (every
     object boundary is a candidate: exact SAH). right_area[axis * num + p] holds the area of slots
     [p, end) from the right-to-left pass."""
@@ -404,7 +400,8 @@ def longest_axis(ext: wp.vec3) -> int:
 
 
 @wp.kernel
-def split_nodes(lb: int, m: int, level: int, max_depth: int, max_leaf: int, cost_ratio: float, bin_rule: int, nlists: int,
+def split_nodes(lb: int, m: int, level: int, max_depth: int, max_leaf: int, cost_ratio: float, bin_rule: int,
+                nlists: int,
                 n_count: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3),
                 n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), e_cost: wp.array(dtype=float),
                 e_axis: wp.array(dtype=int), e_nleft: wp.array(dtype=int), e_bin: wp.array(dtype=int),
@@ -1057,54 +1054,63 @@ def traverse_heap(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int
 
 
 @wp.func
-def bvh_query(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, mode: int, any_hit: int) -> Hit:
+def bvh_closest_hit_stackless(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
     ray = make_ray(o, d)
     if not ray_valid(ray):
         return empty_hit()
-    if mode == TRAV_ORDERED:
-        return traverse_ordered(h, ray, tmin, tmax, any_hit)
-    if mode == TRAV_HEAP:
-        return traverse_heap(h, ray, tmin, tmax, any_hit)
-    return traverse_stackless(h, ray, tmin, tmax, any_hit)
-
-
-@wp.func
-def bvh_closest_hit(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    """Closest hit with the traversal chosen at build time (handle.closest_mode)."""
-    return bvh_query(h, o, d, tmin, tmax, h.closest_mode, 0)
-
-
-@wp.func
-def bvh_any_hit(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    """Any hit (occlusion) with the traversal chosen at build time (handle.any_mode)."""
-    return bvh_query(h, o, d, tmin, tmax, h.any_mode, 1)
-
-
-@wp.func
-def bvh_closest_hit_stackless(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return bvh_query(h, o, d, tmin, tmax, TRAV_STACKLESS, 0)
+    return traverse_stackless(h, ray, tmin, tmax, 0)
 
 
 @wp.func
 def bvh_any_hit_stackless(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return bvh_query(h, o, d, tmin, tmax, TRAV_STACKLESS, 1)
+    ray = make_ray(o, d)
+    if not ray_valid(ray):
+        return empty_hit()
+    return traverse_stackless(h, ray, tmin, tmax, 1)
 
 
 @wp.func
 def bvh_closest_hit_ordered(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return bvh_query(h, o, d, tmin, tmax, TRAV_ORDERED, 0)
+    ray = make_ray(o, d)
+    if not ray_valid(ray):
+        return empty_hit()
+    return traverse_ordered(h, ray, tmin, tmax, 0)
 
 
 @wp.func
 def bvh_any_hit_ordered(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return bvh_query(h, o, d, tmin, tmax, TRAV_ORDERED, 1)
+    ray = make_ray(o, d)
+    if not ray_valid(ray):
+        return empty_hit()
+    return traverse_ordered(h, ray, tmin, tmax, 1)
 
 
 @wp.func
 def bvh_closest_hit_heap(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return bvh_query(h, o, d, tmin, tmax, TRAV_HEAP, 0)
+    ray = make_ray(o, d)
+    if not ray_valid(ray):
+        return empty_hit()
+    return traverse_heap(h, ray, tmin, tmax, 0)
 
 
 @wp.func
 def bvh_any_hit_heap(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return bvh_query(h, o, d, tmin, tmax, TRAV_HEAP, 1)
+    ray = make_ray(o, d)
+    if not ray_valid(ray):
+        return empty_hit()
+    return traverse_heap(h, ray, tmin, tmax, 1)
+
+
+# The defaults: the fastest variant per query type, measured single-thread against warp_mesh on the
+# shared scenes (ordered is ahead for closest hits, the stackless walk for any hits). Each is one
+# traversal inlined; a runtime switch between variants cost ~10% (larger kernel code).
+@wp.func
+def bvh_closest_hit(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    """Closest hit in [tmin, tmax): the ordered traversal."""
+    return bvh_closest_hit_ordered(h, o, d, tmin, tmax)
+
+
+@wp.func
+def bvh_any_hit(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    """Any hit in [tmin, tmax) (occlusion): the stackless skip-pointer walk."""
+    return bvh_any_hit_stackless(h, o, d, tmin, tmax)

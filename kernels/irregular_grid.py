@@ -332,7 +332,16 @@ def k_classify(verts: wp.array(dtype=wp.vec3), info: GridInfo, ref_prim: wp.arra
             ok = False
         if ok:
             clo = lo + wp.vec3i(bx * half, by * half, bz * half)
-            if tri_overlaps_cell(verts, info, p, clo, clo + wp.vec3i(half, half, half)):
+            chi = clo + wp.vec3i(half, half, half)
+            bl, bh = cell_box(info, clo, chi)
+            # a vertex inside the closed child box decides it without the SAT
+            inside = False
+            for t in range(3):
+                q = verts[3 * p + t]
+                if q[0] >= bl[0] and q[0] <= bh[0] and q[1] >= bl[1] and q[1] <= bh[1]:
+                    if q[2] >= bl[2] and q[2] <= bh[2]:
+                        inside = True
+            if inside or tri_overlaps_cell(verts, info, p, clo, chi):
                 m = m | (1 << j)
                 n += 1
     mask[i] = m
@@ -572,7 +581,8 @@ def k_merge_sizes(cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.
 @wp.kernel
 def k_merge_emit(cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.vec4i), refs: wp.array(dtype=int),
                  partner: wp.array(dtype=int), absorbed: wp.array(dtype=int), new_index: wp.array(dtype=int),
-                 ref_base: int, ref_off: wp.array(dtype=int), out_lo: wp.array(dtype=wp.vec4i), out_hi: wp.array(dtype=wp.vec4i),
+                 ref_base: int, ref_off: wp.array(dtype=int), out_lo: wp.array(dtype=wp.vec4i),
+                 out_hi: wp.array(dtype=wp.vec4i),
                  out_refs: wp.array(dtype=int), new_id: wp.array(dtype=int), pass_id: int, stamp: wp.array(dtype=int),
                  rejpass: wp.array(dtype=wp.vec3i), nbr: wp.array(dtype=wp.vec3i), out_stamp: wp.array(dtype=int),
                  out_rejpass: wp.array(dtype=wp.vec3i), out_nbr: wp.array(dtype=wp.vec3i)):

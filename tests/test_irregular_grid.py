@@ -8,7 +8,6 @@ import warp as wp
 import warp_accel as wa
 from scenes.procedural import make_scene
 from warp_accel import rays as R
-from warp_accel.kernels.geometry import Hit  # noqa: F401  (used by the user kernel below)
 from warp_accel.kernels.irregular_grid import IrregularGrid, irregular_grid_closest_hit
 
 KIND = "irregular_grid"
@@ -189,6 +188,16 @@ def test_alpha_zero_is_unmerged(scenes):
     assert acc.stats["cells"] == acc.stats["cells_initial"]
     merged = build(scenes["soup"])
     assert merged.stats["cells"] < merged.stats["cells_initial"]
+
+
+def test_merge_memo_same_result(scenes):
+    """Remembering rejected pairs only saves work: the merged grid is the same as re-evaluating all."""
+    for name in ("soup", "room", "slivers"):
+        a = build(scenes[name])
+        b = build(scenes[name], merge_memo=False)
+        assert a.stats["merge_passes_cells"] == b.stats["merge_passes_cells"]
+        for k in ("cell_lo", "cell_hi", "refs", "voxel_map"):
+            assert np.array_equal(a.stages["merge"][k], b.stages["merge"][k]), k
 
 
 def test_builds_identical(scenes):

@@ -9,11 +9,17 @@ import warp as wp
 
 from .kernels import bvh as K
 
-from .accel import Accel, register
+from .accel import Accel, make_trace_kernel, register
 
 BUILDERS = ("binned_sah", "sweep_sah", "median")
-TRAVERSALS = {"stackless": 0, "ordered": 1, "heap": 2}
-# "auto": the fastest per query type, measured single-thread on the shared scenes (see the report)
+# traversal -> (closest-hit query, any-hit query)
+TRAVERSALS = {
+    "stackless": (K.bvh_closest_hit_stackless, K.bvh_any_hit_stackless),
+    "ordered": (K.bvh_closest_hit_ordered, K.bvh_any_hit_ordered),
+    "heap": (K.bvh_closest_hit_heap, K.bvh_any_hit_heap),
+}
+# "auto": the fastest per query type (what bvh_closest_hit / bvh_any_hit are), measured
+# single-thread against warp_mesh on the shared scenes
 AUTO_CLOSEST = "ordered"
 AUTO_ANY = "stackless"
 NODE_BYTES = 32
@@ -39,7 +45,7 @@ class BvhAccel(Accel):
             "builder": "binned_sah",
             "traversal": "auto",  # closest and any-hit; or set any_traversal separately
             "any_traversal": None,  # None: as traversal
-            "cost_ratio": 0.5,  # intersection : traversal cost in the SAH (0.5 measured best on sponza)
+            "cost_ratio": 1.0,  # intersection : traversal cost (Ci = Ct; 0.5 builds faster, traces tiny scenes slower)
             "max_leaf_size": 8,
             "bins": 16,  # per axis, binned_sah (and sweep_sah below sweep_levels)
             "sweep_levels": 64,  # sweep_sah: levels that use the exact sweep, deeper ones use bins
@@ -71,8 +77,8 @@ class BvhAccel(Accel):
             if not (lo <= v <= hi):
                 raise ValueError(f"bvh: {name} must be in [{lo}, {hi}], got {v}")
         s = self.param("slices")
-        if s is not None and (not _is_int(s) or s < 1):
-            raise ValueError(f"bvh: slices must be None or a positive int, got {s!r}")
+        if s is not None and (not _is_int(s) or not 1 <= s <= 1024):
+            raise ValueError(f"bvh: slices must be None or an int in [1, 1024], got {s!r}")
         # balanced halving must reach max_leaf_size within max_depth
         n = self.scene.num_triangles
         need = max(0, math.ceil(math.log2(max(1, -(-n // self.param("max_leaf_size"))))))
@@ -83,11 +89,21 @@ class BvhAccel(Accel):
     def _modules(self):
         return [K]
 
-    def _mode(self, name, auto):
+    def _traversal(self, name, auto):
         t = self.param(name)
         if t is None:
             t = self.param("traversal")
-        return TRAVERSALS[auto if t == "auto" else t]
+        return auto if t == "auto" else t
+
+    def _trace_kernel(self):
+        """trace() gets a kernel with exactly the chosen traversals inlined (no runtime switch)."""
+        closest = self._traversal("traversal", AUTO_CLOSEST)
+        anyt = self._traversal("any_traversal", AUTO_ANY)
+        key = (type(self), closest, anyt)
+        if key not in Accel._kernel_cache:
+            Accel._kernel_cache[key] = make_trace_kernel(self.handle_type, TRAVERSALS[closest][0],
+                                                         TRAVERSALS[anyt][1])
+        return Accel._kernel_cache[key]
 
     def _build(self):
         dev = self.device
@@ -212,8 +228,8 @@ class BvhAccel(Accel):
                                                   shi] + E)
                 bin_rule = 0
             elif not fused or level == 0:
-                launch("eval", K.eval_binned, m, [lb, nbins, max_leaf, ratio, A["n_start"], A["n_count"], A["n_clo"], A["n_chi"],
-                                                  slo, shi] + E)
+                launch("eval", K.eval_binned, m, [lb, nbins, max_leaf, ratio, A["n_start"], A["n_count"],
+                                                  A["n_clo"], A["n_chi"], slo, shi] + E)
                 bin_rule = 1
             else:
                 bin_rule = 1  # evaluated by the previous level's partition_binned
@@ -263,7 +279,8 @@ class BvhAccel(Accel):
 
         num_nodes = levels[-1][1]
         depth = len(levels) - 1
-        if depth > max_depth or depth >= int(K.STACK_SIZE):
+        # the ordered traversal pushes at most one entry per level below the root
+        if depth > max_depth or depth > int(K.STACK_SIZE):
             raise ValueError(f"bvh: depth {depth} exceeds max_depth {max_depth} (builder bug)")
 
         # --- depth-first order: subtree sizes bottom-up, offsets top-down, then scatter
@@ -294,8 +311,6 @@ class BvhAccel(Accel):
         h.nodes = nodes
         h.prim_idx = order
         h.num_nodes = num_nodes
-        h.closest_mode = self._mode("traversal", AUTO_CLOSEST)
-        h.any_mode = self._mode("any_traversal", AUTO_ANY)
         self.handle = h
         self.num_nodes = num_nodes
         wp.synchronize_device(dev)
@@ -312,8 +327,8 @@ class BvhAccel(Accel):
         passes["stats"] = time.perf_counter() - t0
         self.stats.update({
             "builder": builder,
-            "traversal": {v: k for k, v in TRAVERSALS.items()}[h.closest_mode],
-            "any_traversal": {v: k for k, v in TRAVERSALS.items()}[h.any_mode],
+            "traversal": self._traversal("traversal", AUTO_CLOSEST),
+            "any_traversal": self._traversal("any_traversal", AUTO_ANY),
             "nodes": num_nodes,
             "leaves": leaves,
             "depth": depth,

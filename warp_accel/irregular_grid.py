@@ -21,6 +21,8 @@ PRESETS = {
 
 # virtual resolution per axis stays below this, so voxel coordinates and map targets fit in int32
 MAX_VRES = 1 << 29
+# voxel-map words are int32 (target << 2) | span: targets (cell ids, word offsets) below 2^29
+MAX_TARGET = 1 << 29
 
 
 def _scan(src: wp.array, n: int):
@@ -75,6 +77,7 @@ class IrregularGridAccel(Accel):
             "top_density": None,  # None: from the preset (0.12)
             "second_density": None,  # None: from the preset (2.4)
             "merge_alpha": 0.995,
+            "merge_memo": True,  # skip re-evaluating rejected pairs that did not change (same result, faster)
             "flatten": True,
             "flatten_span": 3,  # octree levels per flattened map node (1..3; 1 = compacted octree)
             "expansion_passes": 3,
@@ -108,7 +111,7 @@ class IrregularGridAccel(Accel):
         e = self.param("expansion_passes")
         if isinstance(e, bool) or not isinstance(e, int) or e < 0:
             raise ValueError(f"expansion_passes must be an int >= 0, got {e!r}")
-        for name in ("expansion_subset_only", "flatten", "keep_stages", "compress"):
+        for name in ("expansion_subset_only", "flatten", "keep_stages", "compress", "merge_memo"):
             if not isinstance(self.param(name), bool):
                 raise TypeError(f"{name} must be a bool")
         m = self.param("max_memory_bytes")
@@ -338,6 +341,8 @@ class IrregularGridAccel(Accel):
         last = levels[-1]
         words = last[5] + last[3]
         self._mem_check("initial grid", words * 60)
+        if words >= MAX_TARGET:
+            raise MemoryError(f"irregular_grid: {words} voxel-map words exceed the 29-bit map target")
         g_lo = wp.empty(words, dtype=wp.vec3i, device=dev)
         g_side = wp.empty(words, dtype=int, device=dev)
         g_leaf = wp.zeros(words + 1, dtype=int, device=dev)
@@ -435,6 +440,8 @@ class IrregularGridAccel(Accel):
         nxt = wp.empty(n, dtype=int, device=dev)
         prv = wp.full(n, -1, dtype=int, device=dev)
         ucount = wp.empty(n, dtype=int, device=dev)
+        if not self.param("merge_memo"):
+            self._rejpass.fill_(wp.vec3i(-1, -1, -1))
         self._launch(K.k_merge_propose, n, [self.info, self._map, self._cell_lo, self._cell_hi, self._refs, axis, sched,
                                             pid, self._stamp, self._rejpass, self._nbr, nxt, prv, ucount])
         partner = wp.full(n, -1, dtype=int, device=dev)
@@ -493,6 +500,8 @@ class IrregularGridAccel(Accel):
             per_level.append((offset, count, scanned, total))
             base += total
         self._mem_check("flattened voxel map", base * 4)
+        if base >= MAX_TARGET:
+            raise MemoryError(f"irregular_grid: {base} flattened voxel-map words exceed the 29-bit map target")
         new = wp.empty(base, dtype=int, device=dev)
         self._launch(K.k_flat_top, self._ntop, [old, depth, node_off, span, new])
         for offset, count, scanned, total in per_level:
@@ -517,8 +526,8 @@ class IrregularGridAccel(Accel):
         hi_b = wp.empty(n, dtype=wp.vec4i, device=dev)
         for p in range(passes):
             for axis in range(3):
-                self._launch(K.k_expand_axis, n, [self.info, self._map, self._cell_lo, self._cell_hi, self._refs, tri_lo,
-                                                  tri_hi, axis, subset_only, retry, lo_b, hi_b])
+                self._launch(K.k_expand_axis, n, [self.info, self._map, self._cell_lo, self._cell_hi, self._refs,
+                                                  tri_lo, tri_hi, axis, subset_only, retry, lo_b, hi_b])
                 self._cell_lo, lo_b = lo_b, self._cell_lo
                 self._cell_hi, hi_b = hi_b, self._cell_hi
             self._snapshot(f"expand_{p}")

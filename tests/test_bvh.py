@@ -197,6 +197,8 @@ def test_depth_bound_and_params(identical, soup):
         wa.build(soup, "bvh", cost_ratio="high")
     with pytest.raises(ValueError):
         wa.build(soup, "bvh", bins=1)
+    with pytest.raises(ValueError):
+        wa.build(soup, "bvh", max_memory_bytes=1000)
     # one triangle: a single leaf
     one = wa.Scene(np.eye(3, dtype=np.float32), np.array([[0, 1, 2]]))
     acc = wa.build(one, "bvh")

@@ -51,6 +51,7 @@ class BvhAccel(Accel):
             "sweep_levels": 64,  # sweep_sah: levels that use the exact sweep, deeper ones use bins
             "max_depth": 48,  # <= the traversal stack (64)
             "slices": None,  # partition work items per node (None: 1 on CPU, more on GPU)
+            "max_memory_bytes": 4 * 2**30,  # the build's peak (kept plus temporary arrays)
         }
 
     def _check_params(self):
@@ -79,12 +80,31 @@ class BvhAccel(Accel):
         s = self.param("slices")
         if s is not None and (not _is_int(s) or not 1 <= s <= 1024):
             raise ValueError(f"bvh: slices must be None or an int in [1, 1024], got {s!r}")
+        mem = self.param("max_memory_bytes")
+        if not _is_number(mem):
+            raise TypeError(f"bvh: max_memory_bytes must be a number, got {type(mem).__name__}")
+        need = self.build_bytes_estimate()
+        if need > mem:
+            raise ValueError(f"bvh: the build needs about {need} bytes > max_memory_bytes={mem}")
         # balanced halving must reach max_leaf_size within max_depth
         n = self.scene.num_triangles
         need = max(0, math.ceil(math.log2(max(1, -(-n // self.param("max_leaf_size"))))))
         if need > self.param("max_depth"):
             raise ValueError(f"bvh: {n} triangles need depth {need} with max_leaf_size="
                              f"{self.param('max_leaf_size')} > max_depth={self.param('max_depth')}")
+
+    def build_bytes_estimate(self) -> int:
+        """Upper bound of the build's peak memory, from the array sizes _build allocates."""
+        n = self.scene.num_triangles
+        lists = 1 if self.param("builder") == "binned_sah" else 3
+        slices = self.param("slices") or 4
+        per_tri = (36  # triangle boxes and centroids
+                   + 2 * 60  # breadth-first node records (2n nodes at most)
+                   + lists * 2 * (4 + 24)  # ping-pong lists with their slot boxes
+                   + 4 + 12 + 60 + 16 + 8 + 8 * slices  # side, sweep areas, per-level scratch
+                   + (16 if lists == 3 else 0)  # sort keys and values
+                   + 2 * NODE_BYTES + 4 + 36 + 8)  # the kept nodes, order, triangles; sizes, dfs
+        return per_tri * n
 
     def _modules(self):
         return [K]

@@ -33,10 +33,9 @@ class WarpMeshAccel(Accel):
         self.handle = h
 
     def extra_memory_bytes(self):
-        # wp.Mesh's BVH lives in native memory that Warp does not expose: estimate it as Warp lays it
-        # out (two 16-byte bound records per node, 2*leaves-1 nodes, plus the primitive index array).
+        # wp.Mesh's BVH lives in native memory Warp does not expose. Counted as Warp 1.20's native code
+        # allocates it (mesh.cpp, bvh.cpp): per-triangle bounds (2 x vec3), 2F-1 nodes (two 16-byte
+        # halves + a parent index; allocated for 2F-1 whatever the leaf size), primitive indices.
         n = self.scene.num_triangles
-        leaf = self.param("bvh_leaf_size") or 1
-        leaves = max(1, -(-n // leaf))
-        self.stats["memory_note"] = "BVH part estimated: 32 B/node x (2*leaves-1) + 4 B/triangle"
-        return 32 * (2 * leaves - 1) + 4 * n
+        self.stats["memory_note"] = "points + indices + native BVH: 24 B/tri bounds + 36 B x (2F-1) nodes + 4 B/tri"
+        return 24 * n + 36 * (2 * n - 1) + 4 * n

@@ -461,6 +461,17 @@ def split_nodes(lb: int, m: int, level: int, max_depth: int, max_leaf: int, cost
 
 
 @wp.kernel
+def scan_splits(m: int, do_split: wp.array(dtype=int), child_off: wp.array(dtype=int)):
+    """One thread: exclusive scan of the split flags, total at [m] (a replayed launch is cheaper
+    than a scan call on small CPU levels; the GPU path uses wp.utils.array_scan)."""
+    acc = int(0)
+    for k in range(m):
+        child_off[k] = acc
+        acc += do_split[k]
+    child_off[m] = acc
+
+
+@wp.kernel
 def emit_children(lb: int, le: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
                   n_child: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3),
                   n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), do_split: wp.array(dtype=int),

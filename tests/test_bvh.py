@@ -289,3 +289,19 @@ def test_heap_fallback_when_full():
     d = random_dirs(rng, 300)
     tmax = np.concatenate([np.full(150, 1e-3), np.full(150, np.inf)]).astype(np.float32)
     assert_agrees(scene, o, d, 0.0, tmax, traversal="heap", max_leaf_size=1)
+
+
+@pytest.mark.parametrize("traversal", TRAVERSALS)
+def test_fast_triangle_test_matches_brute_force_fast(traversal, soup):
+    """With triangle_test='fast' the reordered (v0, e1, e2) copy is tested: same hits as brute force."""
+    rng = np.random.default_rng(SEED)
+    o = box_points(soup, rng, 600, grow=0.2)
+    d = random_dirs(rng, 600)
+    acc = wa.build(soup, "bvh", traversal=traversal, triangle_test="fast")
+    ref = build_cached(soup, "brute_force", triangle_test="fast")
+    for any_hit in (False, True):
+        h = acc.trace(o, d, any_hit=any_hit)
+        r = ref.trace(o, d, any_hit=any_hit)
+        assert np.array_equal(h.hit, r.hit)
+        if not any_hit:
+            assert np.array_equal(h.prim, r.prim) and np.array_equal(h.t, r.t)

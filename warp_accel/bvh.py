@@ -215,7 +215,7 @@ class BvhAccel(Accel):
         launch("lists", K.gather_slots, nlists * n, [lists, A["tri_lo"], A["tri_hi"], slo, shi])
         other_lo = wp.empty(nlists * n, dtype=wp.vec3, device=dev)
         other_hi = wp.empty(nlists * n, dtype=wp.vec3, device=dev)
-        side = wp.zeros(n, dtype=int, device=dev)
+        side = wp.zeros(n if nlists == 3 else 1, dtype=int, device=dev)  # per-prim side, three lists only
         right_area = wp.empty(3 * n, dtype=float, device=dev) if sweep_levels > 0 else None
 
         # per-level scratch, sized for the widest level (<= n nodes)
@@ -232,6 +232,7 @@ class BvhAccel(Accel):
         s_bin = wp.empty(cap, dtype=int, device=dev)
         do_split = wp.empty(cap + 1, dtype=int, device=dev)
         child_off = wp.empty(cap + 1, dtype=int, device=dev)
+        child_off_host = child_off.numpy() if dev.is_cpu else None
         slice_left = wp.empty(cap * slices + 1, dtype=int, device=dev) if slices > 1 else None
         slice_off = wp.empty(cap * slices + 1, dtype=int, device=dev) if slices > 1 else do_split  # unread
         levels = []  # (begin, end) of each level's nodes
@@ -257,8 +258,12 @@ class BvhAccel(Accel):
                                                A["n_count"], A["n_lo"], A["n_hi"], A["n_clo"], A["n_chi"],
                                                e_cost, e_axis, e_nleft, e_bin, s_rule, s_axis, s_nleft, s_bin,
                                                do_split], (0, 1, 2))
-            timed("split", wp.utils.array_scan, do_split[:m + 1], child_off[:m + 1], inclusive=False)
-            nsplit = int(child_off[m:m + 1].numpy()[0])
+            if dev.is_cpu:
+                replay("split", K.scan_splits, 1, [m, do_split, child_off], (0,))
+                nsplit = int(child_off_host[m])  # a view of the CPU array: no copy
+            else:
+                timed("split", wp.utils.array_scan, do_split[:m + 1], child_off[:m + 1], inclusive=False)
+                nsplit = int(child_off[m:m + 1].numpy()[0])
             replay("split", K.emit_children, m, [lb, le, A["n_start"], A["n_count"], A["n_child"], A["n_lo"],
                                                  A["n_hi"], A["n_clo"], A["n_chi"], do_split, child_off, s_rule,
                                                  s_nleft, e_box], (0, 1))

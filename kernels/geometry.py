@@ -295,6 +295,40 @@ def triangle_box_overlap(v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, bmin: wp.vec3, b
 
 
 @wp.func
+def grid_plane(origin: float, cell_size: float, i: int) -> float:
+    """World coordinate of plane i of a regular grid axis. Every cell bound of every grid, in build
+    and traversal, comes from here, so neighbouring cells share their plane bit for bit."""
+    return origin + float(i) * cell_size
+
+
+@wp.func
+def grid_box(origin: wp.vec3, cell_size: wp.vec3, lo: wp.vec3i, hi: wp.vec3i):
+    """World box (min corner, max corner) of the integer cell range [lo, hi) of a grid."""
+    bmin = wp.vec3(grid_plane(origin[0], cell_size[0], lo[0]), grid_plane(origin[1], cell_size[1], lo[1]),
+                   grid_plane(origin[2], cell_size[2], lo[2]))
+    bmax = wp.vec3(grid_plane(origin[0], cell_size[0], hi[0]), grid_plane(origin[1], cell_size[1], hi[1]),
+                   grid_plane(origin[2], cell_size[2], hi[2]))
+    return bmin, bmax
+
+
+@wp.func
+def grid_coord(origin: float, cell_size: float, inv_cell_size: float, n: int, p: float) -> int:
+    """Cell index on one axis containing coordinate p, clamped to [0, n-1] and made consistent with
+    grid_plane (the floor of the reciprocal product can be one off next to a plane)."""
+    f = (p - origin) * inv_cell_size
+    i = int(0)
+    if f >= float(n):  # also keeps huge values away from the int cast
+        i = n - 1
+    elif f > 0.0:
+        i = int(f)
+    if i > 0 and p < grid_plane(origin, cell_size, i):
+        i = i - 1
+    if i < n - 1 and p >= grid_plane(origin, cell_size, i + 1):
+        i = i + 1
+    return i
+
+
+@wp.func
 def triangle_vertex(verts: wp.array(dtype=wp.vec3), prim: int, k: int) -> wp.vec3:
     """Vertex k of triangle prim in the scene's flat per-triangle layout (3 vec3 per triangle)."""
     return verts[prim * 3 + k]

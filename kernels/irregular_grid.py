@@ -11,7 +11,8 @@ import warp as wp
 # build and traversal only: no adjoints (halves the compile time of this module)
 wp.set_module_options({"enable_backward": False})
 
-from .geometry import Hit, Ray, Triangles, empty_hit, make_ray, ray_box, ray_valid, test_prim, triangle_box_overlap
+from .geometry import (Hit, Ray, Triangles, empty_hit, grid_box, grid_plane, make_ray, ray_box, ray_valid, test_prim,
+                       triangle_box_overlap)
 
 # relative widening of triangle bbox index ranges (in units of the target cell width): the exact
 # SAT filter runs afterwards, so extra candidates only cost a test while a missing one is a hole
@@ -52,14 +53,12 @@ class IrregularGrid:
 @wp.func
 def cell_plane(info: GridInfo, axis: int, k: int) -> float:
     """World coordinate of integer voxel plane k on an axis: the only such formula in the kind."""
-    return info.bmin[axis] + float(k) * info.h[axis]
+    return grid_plane(info.bmin[axis], info.h[axis], k)
 
 
 @wp.func
 def cell_box(info: GridInfo, lo: wp.vec3i, hi: wp.vec3i):
-    bl = wp.vec3(cell_plane(info, 0, lo[0]), cell_plane(info, 1, lo[1]), cell_plane(info, 2, lo[2]))
-    bh = wp.vec3(cell_plane(info, 0, hi[0]), cell_plane(info, 1, hi[1]), cell_plane(info, 2, hi[2]))
-    return bl, bh
+    return grid_box(info.bmin, info.h, lo, hi)
 
 
 @wp.func

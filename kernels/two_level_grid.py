@@ -8,7 +8,8 @@ leaf_offsets (L + 1 ints, CSR) give each leaf's range in refs (primitive ids, as
 
 import warp as wp
 
-from .geometry import Hit, Ray, Triangles, empty_hit, intersect_triangle, make_ray, ray_box, ray_valid, triangle_box_overlap
+from .geometry import (Hit, Ray, Triangles, empty_hit, grid_box, grid_coord, grid_plane, intersect_triangle, make_ray,
+                       ray_box, ray_valid, triangle_box_overlap)
 
 # bbox -> cell range padding, in cell units: a triangle touching a cell plane goes to both sides,
 # so the rounding of the range never drops a cell that the traversal may put the hit point in
@@ -32,19 +33,9 @@ class TwoLevelGridHandle:
 
 
 @wp.func
-def cell_plane(org: float, size: float, i: int) -> float:
-    """The i-th cell plane of one axis; every cell bound of build and traversal comes from here."""
-    return org + float(i) * size
-
-
-@wp.func
 def cell_box(org: wp.vec3, size: wp.vec3, c: wp.vec3i):
     """World box of cell c of a grid with origin org and cell size size (top cells and leaves)."""
-    lo = wp.vec3(cell_plane(org[0], size[0], c[0]), cell_plane(org[1], size[1], c[1]), cell_plane(org[2], size[2], c[2]))
-    hi = wp.vec3(
-        cell_plane(org[0], size[0], c[0] + 1), cell_plane(org[1], size[1], c[1] + 1), cell_plane(org[2], size[2], c[2] + 1)
-    )
-    return lo, hi
+    return grid_box(org, size, c, c + wp.vec3i(1, 1, 1))
 
 
 @wp.func
@@ -324,12 +315,6 @@ def emit_leaf_pairs(
 
 
 @wp.func
-def cell_index(org: float, inv_size: float, res: int, x: float) -> int:
-    """Cell of coordinate x on one axis, clamped into [0, res) (clamped as a float: no NaN/inf casts)."""
-    return int(wp.clamp(wp.floor((x - org) * inv_size), 0.0, float(res - 1)))
-
-
-@wp.func
 def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
     """Outer 3D-DDA over top cells; in a non-empty top cell, an inner 3D-DDA over its leaves on the
     top cell's [t_enter, t_exit]. A hit is never thrown away, but the walk stops only once the best
@@ -345,7 +330,7 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
     dx = h.dims[0]
     dy = h.dims[1]
     dz = h.dims[2]
-    ghi = wp.vec3(cell_plane(org[0], cs[0], dx), cell_plane(org[1], cs[1], dy), cell_plane(org[2], cs[2], dz))
+    ghi = wp.vec3(grid_plane(org[0], cs[0], dx), grid_plane(org[1], cs[1], dy), grid_plane(org[2], cs[2], dz))
     span = ray_box(ray, org, ghi, tmin, tmax)
     if not (span[0] <= span[1]):
         return best
@@ -360,9 +345,9 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
     icy = 1.0 / cs[1]
     icz = 1.0 / cs[2]
     p = ray.o + span[0] * ray.d
-    ix = cell_index(org[0], icx, dx, p[0])
-    iy = cell_index(org[1], icy, dy, p[1])
-    iz = cell_index(org[2], icz, dz, p[2])
+    ix = grid_coord(org[0], cs[0], icx, dx, p[0])
+    iy = grid_coord(org[1], cs[1], icy, dy, p[1])
+    iz = grid_coord(org[2], cs[2], icz, dz, p[2])
     sx = int(1)
     nx = ix + 1  # index of the plane the ray leaves the current cell through
     if vx < 0.0:
@@ -378,9 +363,9 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
     if vz < 0.0:
         sz = -1
         nz = iz
-    tnx = (cell_plane(org[0], cs[0], nx) - ox) * vx
-    tny = (cell_plane(org[1], cs[1], ny) - oy) * vy
-    tnz = (cell_plane(org[2], cs[2], nz) - oz) * vz
+    tnx = (grid_plane(org[0], cs[0], nx) - ox) * vx
+    tny = (grid_plane(org[1], cs[1], ny) - oy) * vy
+    tnz = (grid_plane(org[2], cs[2], nz) - oz) * vz
     c = (iz * dy + iy) * dx + ix
 
     best_t = tmax  # search bound; a hit shortens it
@@ -426,9 +411,9 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
                 tlo, thi = cell_box(org, cs, wp.vec3i(ix, iy, iz))
                 ls = leaf_size(cs, wp.vec3i(rx, ry, rz))
                 q = ray.o + t_enter * ray.d
-                lx = cell_index(tlo[0], float(rx) * icx, rx, q[0])
-                ly = cell_index(tlo[1], float(ry) * icy, ry, q[1])
-                lz = cell_index(tlo[2], float(rz) * icz, rz, q[2])
+                lx = grid_coord(tlo[0], ls[0], float(rx) * icx, rx, q[0])
+                ly = grid_coord(tlo[1], ls[1], float(ry) * icy, ry, q[1])
+                lz = grid_coord(tlo[2], ls[2], float(rz) * icz, rz, q[2])
                 lnx = lx + 1
                 if vx < 0.0:
                     lsx = -1
@@ -441,9 +426,9 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
                 if vz < 0.0:
                     lsz = -1
                     lnz = lz
-                ltx = (cell_plane(tlo[0], ls[0], lnx) - ox) * vx
-                lty = (cell_plane(tlo[1], ls[1], lny) - oy) * vy
-                ltz = (cell_plane(tlo[2], ls[2], lnz) - oz) * vz
+                ltx = (grid_plane(tlo[0], ls[0], lnx) - ox) * vx
+                lty = (grid_plane(tlo[1], ls[1], lny) - oy) * vy
+                ltz = (grid_plane(tlo[2], ls[2], lnz) - oz) * vz
                 leaf = tc[0] + (lz * ry + ly) * rx + lx
             lsteps = int(0)
             lmax = rx + ry + rz + 3
@@ -474,7 +459,7 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
                     if lx < 0 or lx >= rx:
                         break
                     lnx += lsx
-                    ltx = (cell_plane(tlo[0], ls[0], lnx) - ox) * vx
+                    ltx = (grid_plane(tlo[0], ls[0], lnx) - ox) * vx
                     leaf += lsx
                 elif lty <= ltz:
                     if best_t <= lty or lty >= t_exit:
@@ -483,7 +468,7 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
                     if ly < 0 or ly >= ry:
                         break
                     lny += lsy
-                    lty = (cell_plane(tlo[1], ls[1], lny) - oy) * vy
+                    lty = (grid_plane(tlo[1], ls[1], lny) - oy) * vy
                     leaf += lsy * rx
                 else:
                     if best_t <= ltz or ltz >= t_exit:
@@ -492,7 +477,7 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
                     if lz < 0 or lz >= rz:
                         break
                     lnz += lsz
-                    ltz = (cell_plane(tlo[2], ls[2], lnz) - oz) * vz
+                    ltz = (grid_plane(tlo[2], ls[2], lnz) - oz) * vz
                     leaf += lsz * rx * ry
             if done:
                 break
@@ -504,21 +489,21 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
             if ix < 0 or ix >= dx:
                 break
             nx += sx
-            tnx = (cell_plane(org[0], cs[0], nx) - ox) * vx
+            tnx = (grid_plane(org[0], cs[0], nx) - ox) * vx
             c += sx
         elif tny <= tnz:
             iy += sy
             if iy < 0 or iy >= dy:
                 break
             ny += sy
-            tny = (cell_plane(org[1], cs[1], ny) - oy) * vy
+            tny = (grid_plane(org[1], cs[1], ny) - oy) * vy
             c += sy * dx
         else:
             iz += sz
             if iz < 0 or iz >= dz:
                 break
             nz += sz
-            tnz = (cell_plane(org[2], cs[2], nz) - oz) * vz
+            tnz = (grid_plane(org[2], cs[2], nz) - oz) * vz
             c += sz * dx * dy
 
     best.cost = cost

@@ -15,7 +15,8 @@ the walk stops in the first cell whose exit t is >= the best t.
 
 import warp as wp
 
-from .geometry import Hit, Ray, Triangles, empty_hit, intersect_triangle, make_ray, ray_box, ray_valid, triangle_box_overlap
+from .geometry import (Hit, Ray, Triangles, empty_hit, grid_box, grid_coord, grid_plane, intersect_triangle, make_ray,
+                       ray_box, ray_valid, triangle_box_overlap)
 
 # direct-mapped mailbox: slot = prim & (MAILBOX_SIZE - 1); a power of two
 MAILBOX_SIZE = 8
@@ -40,38 +41,6 @@ class UniformGrid:
 
 
 # ---------------------------------------------------------------- cell geometry (used everywhere)
-@wp.func
-def cell_plane(lo: float, size: float, i: int) -> float:
-    """World coordinate of plane i on one axis. Cell i spans [plane(i), plane(i+1)]; neighbours
-    share the plane bit for bit because both come from this function."""
-    return lo + float(i) * size
-
-
-@wp.func
-def cell_box(lo: wp.vec3, size: wp.vec3, x: int, y: int, z: int):
-    """World box of cell (x, y, z): (min corner, max corner)."""
-    bmin = wp.vec3(cell_plane(lo[0], size[0], x), cell_plane(lo[1], size[1], y), cell_plane(lo[2], size[2], z))
-    bmax = wp.vec3(cell_plane(lo[0], size[0], x + 1), cell_plane(lo[1], size[1], y + 1), cell_plane(lo[2], size[2], z + 1))
-    return bmin, bmax
-
-
-@wp.func
-def cell_coord(lo: float, size: float, inv_size: float, n: int, p: float) -> int:
-    """Cell index on one axis containing coordinate p, clamped to [0, n-1], made consistent with
-    cell_plane (floor of the reciprocal product can be one off next to a plane)."""
-    f = (p - lo) * inv_size
-    i = int(0)
-    if f >= float(n):  # also keeps huge values away from the int cast
-        i = n - 1
-    elif f > 0.0:
-        i = int(f)
-    if i > 0 and p < cell_plane(lo, size, i):
-        i = i - 1
-    if i < n - 1 and p >= cell_plane(lo, size, i + 1):
-        i = i + 1
-    return i
-
-
 @wp.func
 def cell_range(lo: float, inv_size: float, n: int, a: float, b: float):
     """Cells [i0, i1] on one axis that the interval [a, b] may touch (widened by RANGE_EPS)."""
@@ -117,7 +86,7 @@ def count_refs(
     for z in range(a[2], b[2] + 1):
         for y in range(a[1], b[1] + 1):
             for x in range(a[0], b[0] + 1):
-                bmin, bmax = cell_box(lo, size, x, y, z)
+                bmin, bmax = grid_box(lo, size, wp.vec3i(x, y, z), wp.vec3i(x + 1, y + 1, z + 1))
                 if triangle_box_overlap(v0, v1, v2, bmin, bmax):
                     n += 1
     counts[i] = n
@@ -147,7 +116,7 @@ def emit_refs(
     for z in range(a[2], b[2] + 1):
         for y in range(a[1], b[1] + 1):
             for x in range(a[0], b[0] + 1):
-                bmin, bmax = cell_box(lo, size, x, y, z)
+                bmin, bmax = grid_box(lo, size, wp.vec3i(x, y, z), wp.vec3i(x + 1, y + 1, z + 1))
                 if triangle_box_overlap(v0, v1, v2, bmin, bmax):
                     keys[k] = (z * res[1] + y) * res[0] + x
                     values[k] = i
@@ -180,7 +149,7 @@ def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_h
     rx = g.res[0]
     ry = g.res[1]
     rz = g.res[2]
-    ghi = wp.vec3(cell_plane(lo[0], cs[0], rx), cell_plane(lo[1], cs[1], ry), cell_plane(lo[2], cs[2], rz))
+    ghi = wp.vec3(grid_plane(lo[0], cs[0], rx), grid_plane(lo[1], cs[1], ry), grid_plane(lo[2], cs[2], rz))
     span = ray_box(ray, lo, ghi, tmin, tmax)
     if not (span[0] <= span[1]):
         return best
@@ -192,9 +161,9 @@ def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_h
     vz = ray.inv_d[2]
     # entry cell: the cell of the clipped start point, clamped into the grid
     p = ray.o + span[0] * ray.d
-    ix = cell_coord(lo[0], cs[0], g.inv_cell_size[0], rx, p[0])
-    iy = cell_coord(lo[1], cs[1], g.inv_cell_size[1], ry, p[1])
-    iz = cell_coord(lo[2], cs[2], g.inv_cell_size[2], rz, p[2])
+    ix = grid_coord(lo[0], cs[0], g.inv_cell_size[0], rx, p[0])
+    iy = grid_coord(lo[1], cs[1], g.inv_cell_size[1], ry, p[1])
+    iz = grid_coord(lo[2], cs[2], g.inv_cell_size[2], rz, p[2])
     # step signs from inv_d (|d| < TINY_DIR, including -0.0, has inv_d = +BIG_INV: steps up, never reached)
     sx = int(1)
     nx = ix + 1  # index of the plane the ray leaves the current cell through
@@ -211,9 +180,9 @@ def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_h
     if vz < 0.0:
         sz = -1
         nz = iz
-    tnx = (cell_plane(lo[0], cs[0], nx) - ox) * vx
-    tny = (cell_plane(lo[1], cs[1], ny) - oy) * vy
-    tnz = (cell_plane(lo[2], cs[2], nz) - oz) * vz
+    tnx = (grid_plane(lo[0], cs[0], nx) - ox) * vx
+    tny = (grid_plane(lo[1], cs[1], ny) - oy) * vy
+    tnz = (grid_plane(lo[2], cs[2], nz) - oz) * vz
     strx = sx
     stry = sy * rx
     strz = sz * rx * ry
@@ -267,7 +236,7 @@ def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_h
             if ix < 0 or ix >= rx:
                 break
             nx += sx
-            tnx = (cell_plane(lo[0], cs[0], nx) - ox) * vx
+            tnx = (grid_plane(lo[0], cs[0], nx) - ox) * vx
             c += strx
         elif tny <= tnz:
             if best_t <= tny:
@@ -276,7 +245,7 @@ def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_h
             if iy < 0 or iy >= ry:
                 break
             ny += sy
-            tny = (cell_plane(lo[1], cs[1], ny) - oy) * vy
+            tny = (grid_plane(lo[1], cs[1], ny) - oy) * vy
             c += stry
         else:
             if best_t <= tnz:
@@ -285,7 +254,7 @@ def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_h
             if iz < 0 or iz >= rz:
                 break
             nz += sz
-            tnz = (cell_plane(lo[2], cs[2], nz) - oz) * vz
+            tnz = (grid_plane(lo[2], cs[2], nz) - oz) * vz
             c += strz
 
     best.cost = cost

@@ -47,7 +47,7 @@ def grid_of(accel):
 
 
 def plane(org, size, i):
-    """float32 mirror of K.cell_plane."""
+    """float32 mirror of geometry.grid_plane."""
     return np.float32(org) + np.float32(i) * np.float32(size)
 
 

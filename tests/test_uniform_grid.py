@@ -37,7 +37,7 @@ def grid_arrays(g):
 
 
 def cell_boxes(g):
-    """World boxes of every cell, computed in float32 exactly as cell_plane does: lo + float(i) * size."""
+    """World boxes of every cell, computed in float32 exactly as geometry.grid_plane does: lo + float(i) * size."""
     lo = np.array(g.stats["grid_lo"], np.float32)
     size = np.array(g.stats["cell_size"], np.float32)
     rx, ry, rz = g.stats["resolution"]

@@ -35,7 +35,7 @@ def run_chunks(fn, n: int, threads=None, min_chunk: int = 256):
     if not isinstance(threads, int) or threads < 1:
         raise ValueError(f"threads must be a positive int or None, got {threads!r}")
     # more chunks than threads balances rays of uneven cost
-    chunks = 1 if threads == 1 else min(threads * 4, max(1, n // min_chunk))
+    chunks = 1 if threads == 1 else min(threads * 16, max(1, n // min_chunk))
     if chunks <= 1:
         fn(0, n)
         return

@@ -12,7 +12,7 @@ implicitly i + 1 and its field holds -count instead."""
 
 import warp as wp
 
-from .geometry import INF, Hit, Ray, Triangles, empty_hit, make_ray, ray_box, ray_valid, test_prim
+from .geometry import INF, SLAB_PAD, Hit, Ray, Triangles, empty_hit, make_ray, ray_box, ray_valid, test_prim
 
 # no gradients through a build or a query: skip the backward kernels (compile time)
 wp.set_module_options({"enable_backward": False})
@@ -36,9 +36,10 @@ HeapI = wp.types.vector(length=32, dtype=wp.int32)
 HeapF = wp.types.vector(length=32, dtype=wp.float32)
 BinI = wp.types.vector(length=16, dtype=wp.int32)
 BinF = wp.types.vector(length=16, dtype=wp.float32)
-# bins of all three axes of two nodes (the two children binned while partitioning their parent)
-BinI6 = wp.types.vector(length=96, dtype=wp.int32)
-BinB6 = wp.types.matrix(shape=(96, 3), dtype=wp.float32)
+# bins of all three axes of one node (rows axis * nb + bin); one set per child while partitioning
+# their parent. Per child, not one double-size set: funcs take them by value (copies per sweep).
+BinI3 = wp.types.vector(length=48, dtype=wp.int32)
+BinB3 = wp.types.matrix(shape=(48, 3), dtype=wp.float32)
 
 
 @wp.struct
@@ -75,6 +76,20 @@ class BvhHandle:
 
 
 # ---------------------------------------------------------------- build helpers
+
+
+@wp.func
+def vmin(a: wp.vec3, b: wp.vec3) -> wp.vec3:
+    """wp.min without its NaN handling (two compares per component; build inputs are finite): the
+    bin box updates are the build's hot loops (~5% of a build, measured). Same result on finite values."""
+    return wp.vec3(wp.where(a[0] <= b[0], a[0], b[0]), wp.where(a[1] <= b[1], a[1], b[1]),
+                   wp.where(a[2] <= b[2], a[2], b[2]))
+
+
+@wp.func
+def vmax(a: wp.vec3, b: wp.vec3) -> wp.vec3:
+    return wp.vec3(wp.where(a[0] >= b[0], a[0], b[0]), wp.where(a[1] >= b[1], a[1], b[1]),
+                   wp.where(a[2] >= b[2], a[2], b[2]))
 
 
 @wp.func
@@ -127,8 +142,8 @@ def prim_bounds(verts: wp.array(dtype=wp.vec3), tri_lo: wp.array(dtype=wp.vec3),
     a = verts[3 * i]
     b = verts[3 * i + 1]
     c = verts[3 * i + 2]
-    lo = wp.min(wp.min(a, b), c)
-    hi = wp.max(wp.max(a, b), c)
+    lo = vmin(vmin(a, b), c)
+    hi = vmax(vmax(a, b), c)
     ce = centroid(lo, hi)
     tri_lo[i] = lo
     tri_hi[i] = hi
@@ -183,7 +198,7 @@ def write_eval(k: int, cost: float, axis: int, nleft: int, sbin: int, llo: wp.ve
 
 
 @wp.func
-def sweep_bins(kc: int, cnt: BinI6, blo: BinB6, bhi: BinB6, off: int, nb: int, scale: wp.vec3,
+def sweep_bins(kc: int, cnt: BinI3, blo: BinB3, bhi: BinB3, off: int, nb: int, scale: wp.vec3,
                e_cost: wp.array(dtype=float), e_axis: wp.array(dtype=int), e_nleft: wp.array(dtype=int),
                e_bin: wp.array(dtype=int), e_box: wp.array(dtype=wp.vec3)):
     """Sweeps the planes between the bins of one node (rows off + axis * nb + bin) on each axis and
@@ -206,8 +221,8 @@ def sweep_bins(kc: int, cnt: BinI6, blo: BinB6, bhi: BinB6, off: int, nb: int, s
         acc = int(0)
         for b in range(nb - 1):
             acc += cnt[o + b]
-            alo = wp.min(alo, blo[o + b])
-            ahi = wp.max(ahi, bhi[o + b])
+            alo = vmin(alo, blo[o + b])
+            ahi = vmax(ahi, bhi[o + b])
             lcn[b] = acc
             lar[b] = 0.0
             if acc > 0:
@@ -219,8 +234,8 @@ def sweep_bins(kc: int, cnt: BinI6, blo: BinB6, bhi: BinB6, off: int, nb: int, s
         for i in range(nb - 1):
             b = nb - 1 - i
             acc += cnt[o + b]
-            alo = wp.min(alo, blo[o + b])
-            ahi = wp.max(ahi, bhi[o + b])
+            alo = vmin(alo, blo[o + b])
+            ahi = vmax(ahi, bhi[o + b])
             nl = lcn[b - 1]
             if nl > 0 and acc > 0:
                 cost = lar[b - 1] * float(nl) + half_area(alo, ahi) * float(acc)
@@ -237,18 +252,26 @@ def sweep_bins(kc: int, cnt: BinI6, blo: BinB6, bhi: BinB6, off: int, nb: int, s
         o = off + best_a * nb
         for b in range(nb):
             if b <= best_b:
-                llo = wp.min(llo, blo[o + b])
-                lhi = wp.max(lhi, bhi[o + b])
+                llo = vmin(llo, blo[o + b])
+                lhi = vmax(lhi, bhi[o + b])
             else:
-                rlo = wp.min(rlo, blo[o + b])
-                rhi = wp.max(rhi, bhi[o + b])
+                rlo = vmin(rlo, blo[o + b])
+                rhi = vmax(rhi, bhi[o + b])
     write_eval(kc, best, best_a, best_nl, best_b, llo, lhi, rlo, rhi, e_cost, e_axis, e_nleft, e_bin, e_box)
 
 
 @wp.func
+def bin_count(c: int, nbins: int) -> int:
+    """Bins per axis of a node with c primitives (binning and side decisions must agree). About c / 2:
+    small nodes' sweeps were ~20% of a build, and c bins instead of c / 2 made no measurable
+    difference to the traversal (same SAH cost to 0.5%)."""
+    return wp.min(nbins, wp.max((c + 1) // 2, 2))
+
+
+@wp.func
 def bin_setup(c: int, nbins: int, clo: wp.vec3, chi: wp.vec3):
-    """(bins, per-axis scale) of a node with c primitives: min(nbins, c) bins suffice."""
-    nb = wp.min(nbins, wp.max(c, 2))
+    """(bins, per-axis scale) of a node with c primitives."""
+    nb = bin_count(c, nbins)
     scale = wp.vec3(bin_scale(clo[0], chi[0], nb), bin_scale(clo[1], chi[1], nb), bin_scale(clo[2], chi[2], nb))
     return nb, scale
 
@@ -262,9 +285,9 @@ def eval_range(kc: int, s: int, c: int, nbins: int, clo: wp.vec3, chi: wp.vec3, 
     st = bin_setup(c, nbins, clo, chi)
     nb = st[0]
     scale = st[1]
-    cnt = BinI6()
-    blo = BinB6()
-    bhi = BinB6()
+    cnt = BinI3()
+    blo = BinB3()
+    bhi = BinB3()
     for b in range(3 * nb):
         blo[b] = inf3
         bhi[b] = -inf3
@@ -275,8 +298,8 @@ def eval_range(kc: int, s: int, c: int, nbins: int, clo: wp.vec3, chi: wp.vec3, 
         for a in range(3):
             b = a * nb + bin_of(ce[a], clo[a], scale[a], nb)
             cnt[b] = cnt[b] + 1
-            blo[b] = wp.min(blo[b], lo)
-            bhi[b] = wp.max(bhi[b], hi)
+            blo[b] = vmin(blo[b], lo)
+            bhi[b] = vmax(bhi[b], hi)
     sweep_bins(kc, cnt, blo, bhi, 0, nb, scale, e_cost, e_axis, e_nleft, e_bin, e_box)
 
 
@@ -314,8 +337,8 @@ def range_box(slo: wp.array(dtype=wp.vec3), shi: wp.array(dtype=wp.vec3), begin:
     lo = wp.vec3(INF, INF, INF)
     hi = wp.vec3(-INF, -INF, -INF)
     for p in range(begin, end):
-        lo = wp.min(lo, slo[p])
-        hi = wp.max(hi, shi[p])
+        lo = vmin(lo, slo[p])
+        hi = vmax(hi, shi[p])
     return lo, hi
 
 
@@ -344,14 +367,14 @@ def eval_sweep(lb: int, num: int, n_start: wp.array(dtype=int), n_count: wp.arra
         ahi = -inf3
         for i in range(c):
             p = s + c - 1 - i
-            alo = wp.min(alo, slo[base + p])
-            ahi = wp.max(ahi, shi[base + p])
+            alo = vmin(alo, slo[base + p])
+            ahi = vmax(ahi, shi[base + p])
             right_area[base + p] = half_area(alo, ahi)
         alo = inf3
         ahi = -inf3
         for i in range(1, c):
-            alo = wp.min(alo, slo[base + s + i - 1])
-            ahi = wp.max(ahi, shi[base + s + i - 1])
+            alo = vmin(alo, slo[base + s + i - 1])
+            ahi = vmax(ahi, shi[base + s + i - 1])
             cost = half_area(alo, ahi) * float(i) + right_area[base + s + i] * float(c - i)
             # ties go to the more balanced split (identical boxes would otherwise peel one at a time)
             if cost < best or (cost == best and axis == best_a and wp.abs(2 * i - c) < wp.abs(2 * best_nl - c)):
@@ -399,8 +422,8 @@ def longest_axis(ext: wp.vec3) -> int:
     return a
 
 
-@wp.kernel
-def split_nodes(lb: int, m: int, level: int, max_depth: int, max_leaf: int, cost_ratio: float, bin_rule: int,
+@wp.func
+def split_one(k: int, lb: int, m: int, level: int, max_depth: int, max_leaf: int, cost_ratio: float, bin_rule: int,
                 nlists: int,
                 n_count: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3),
                 n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), e_cost: wp.array(dtype=float),
@@ -410,9 +433,6 @@ def split_nodes(lb: int, m: int, level: int, max_depth: int, max_leaf: int, cost
     """The stopping rule (leaf cost c*Ci vs Ct + Ci*(nL*AL + nR*AR)/A, Ct = 1, Ci = cost_ratio, leaves
     at most max_leaf) and the depth guarantee: an SAH split is taken only if balanced halving can
     still finish every child by max_depth; otherwise (or without a useful plane) halve by index."""
-    k = wp.tid()
-    if k == 0:
-        do_split[m] = 0  # the scan's end: the total of splits
     n = lb + k
     c = n_count[n]
     rule = RULE_LEAF
@@ -461,6 +481,21 @@ def split_nodes(lb: int, m: int, level: int, max_depth: int, max_leaf: int, cost
 
 
 @wp.kernel
+def split_nodes(lb: int, m: int, level: int, max_depth: int, max_leaf: int, cost_ratio: float, bin_rule: int,
+                nlists: int,
+                n_count: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3),
+                n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), e_cost: wp.array(dtype=float),
+                e_axis: wp.array(dtype=int), e_nleft: wp.array(dtype=int), e_bin: wp.array(dtype=int),
+                s_rule: wp.array(dtype=int), s_axis: wp.array(dtype=int), s_nleft: wp.array(dtype=int),
+                s_bin: wp.array(dtype=int), do_split: wp.array(dtype=int)):
+    k = wp.tid()
+    if k == 0:
+        do_split[m] = 0  # the scan's end: the total of splits
+    split_one(k, lb, m, level, max_depth, max_leaf, cost_ratio, bin_rule, nlists, n_count, n_lo, n_hi, n_clo, n_chi,
+              e_cost, e_axis, e_nleft, e_bin, s_rule, s_axis, s_nleft, s_bin, do_split)
+
+
+@wp.kernel
 def scan_splits(m: int, do_split: wp.array(dtype=int), child_off: wp.array(dtype=int)):
     """One thread: exclusive scan of the split flags, total at [m] (a replayed launch is cheaper
     than a scan call on small CPU levels; the GPU path uses wp.utils.array_scan)."""
@@ -471,16 +506,15 @@ def scan_splits(m: int, do_split: wp.array(dtype=int), child_off: wp.array(dtype
     child_off[m] = acc
 
 
-@wp.kernel
-def emit_children(lb: int, le: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
-                  n_child: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3),
-                  n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), do_split: wp.array(dtype=int),
-                  child_off: wp.array(dtype=int), s_rule: wp.array(dtype=int), s_nleft: wp.array(dtype=int),
-                  e_box: wp.array(dtype=wp.vec3)):
+@wp.func
+def emit_one(k: int, lb: int, le: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
+             n_child: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3),
+             n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), do_split: wp.array(dtype=int),
+             child_off: wp.array(dtype=int), s_rule: wp.array(dtype=int), s_nleft: wp.array(dtype=int),
+             e_box: wp.array(dtype=wp.vec3)):
     """Allocates the two children (adjacent) and sets their boxes from the evaluated split. Their
     centroid bounds are the parent's clipped to the child box: conservative, which is all binning
     needs. Halved nodes get their bounds from halve_bounds after the partition."""
-    k = wp.tid()
     n = lb + k
     if do_split[k] == 0:
         n_child[n] = -1
@@ -510,8 +544,40 @@ def emit_children(lb: int, le: int, n_start: wp.array(dtype=int), n_count: wp.ar
             hi = e_box[4 * k + 2 * j + 1]
             n_lo[m] = lo
             n_hi[m] = hi
-            n_clo[m] = wp.max(clo, lo)
-            n_chi[m] = wp.min(chi, hi)
+            n_clo[m] = vmax(clo, lo)
+            n_chi[m] = vmin(chi, hi)
+
+
+@wp.kernel
+def emit_children(lb: int, le: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
+                  n_child: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3),
+                  n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), do_split: wp.array(dtype=int),
+                  child_off: wp.array(dtype=int), s_rule: wp.array(dtype=int), s_nleft: wp.array(dtype=int),
+                  e_box: wp.array(dtype=wp.vec3)):
+    emit_one(wp.tid(), lb, le, n_start, n_count, n_child, n_lo, n_hi, n_clo, n_chi, do_split, child_off, s_rule,
+             s_nleft, e_box)
+
+
+@wp.kernel
+def split_level_serial(lb: int, le: int, m: int, level: int, max_depth: int, max_leaf: int, cost_ratio: float,
+                       bin_rule: int, nlists: int, n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
+                       n_child: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3),
+                       n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3), e_cost: wp.array(dtype=float),
+                       e_axis: wp.array(dtype=int), e_nleft: wp.array(dtype=int), e_bin: wp.array(dtype=int),
+                       e_box: wp.array(dtype=wp.vec3), s_rule: wp.array(dtype=int), s_axis: wp.array(dtype=int),
+                       s_nleft: wp.array(dtype=int), s_bin: wp.array(dtype=int), do_split: wp.array(dtype=int),
+                       child_off: wp.array(dtype=int)):
+    """One thread (CPU, where a launch runs on one thread anyway): split_nodes, the scan and
+    emit_children of a whole level in one launch instead of three."""
+    acc = int(0)
+    for k in range(m):
+        split_one(k, lb, m, level, max_depth, max_leaf, cost_ratio, bin_rule, nlists, n_count, n_lo, n_hi, n_clo,
+                  n_chi, e_cost, e_axis, e_nleft, e_bin, s_rule, s_axis, s_nleft, s_bin, do_split)
+        child_off[k] = acc
+        acc += do_split[k]
+        emit_one(k, lb, le, n_start, n_count, n_child, n_lo, n_hi, n_clo, n_chi, do_split, child_off, s_rule,
+                 s_nleft, e_box)
+    child_off[m] = acc
 
 
 @wp.func
@@ -528,11 +594,11 @@ def halve_child_bounds(left: int, n_start: wp.array(dtype=int), n_count: wp.arra
         chi = wp.vec3(-INF, -INF, -INF)
         s = n_start[m]
         for p in range(s, s + n_count[m]):
-            lo = wp.min(lo, slo[p])
-            hi = wp.max(hi, shi[p])
+            lo = vmin(lo, slo[p])
+            hi = vmax(hi, shi[p])
             ce = centroid(slo[p], shi[p])
-            clo = wp.min(clo, ce)
-            chi = wp.max(chi, ce)
+            clo = vmin(clo, ce)
+            chi = vmax(chi, ce)
         n_lo[m] = lo
         n_hi[m] = hi
         n_clo[m] = clo
@@ -580,7 +646,7 @@ def side_rule(k: int, n: int, nbins: int, n_start: wp.array(dtype=int), n_count:
     r.axis = s_axis[k]
     r.sbin = s_bin[k]
     # the same bin count and scale as eval_binned, so the bins are bit-identical
-    r.nb = wp.min(nbins, wp.max(n_count[n], 2))
+    r.nb = bin_count(n_count[n], nbins)
     r.clo = n_clo[n][r.axis]
     r.scale = bin_scale(r.clo, n_chi[n][r.axis], r.nb)
     return r
@@ -728,7 +794,6 @@ def partition_binned(lb: int, nbins: int, max_leaf: int, cost_ratio: float, n_st
     left = n_child[n]
     kc = 2 * child_off[k]
     inf3 = wp.vec3(INF, INF, INF)
-    # child j's bins are rows 48 * j + axis * nb_j + bin
     need0 = needs_eval(nl, max_leaf, cost_ratio) and rule != RULE_HALVE
     need1 = needs_eval(c - nl, max_leaf, cost_ratio) and rule != RULE_HALVE
     clo0 = n_clo[left]
@@ -739,15 +804,18 @@ def partition_binned(lb: int, nbins: int, max_leaf: int, cost_ratio: float, n_st
     nb1 = st1[0]
     sc0 = st0[1]
     sc1 = st1[1]
-    cnt = BinI6()
-    blo = BinB6()
-    bhi = BinB6()
+    cnt0 = BinI3()
+    blo0 = BinB3()
+    bhi0 = BinB3()
+    cnt1 = BinI3()
+    blo1 = BinB3()
+    bhi1 = BinB3()
     for b in range(3 * nb0):
-        blo[b] = inf3
-        bhi[b] = -inf3
+        blo0[b] = inf3
+        bhi0[b] = -inf3
     for b in range(3 * nb1):
-        blo[48 + b] = inf3
-        bhi[48 + b] = -inf3
+        blo1[b] = inf3
+        bhi1[b] = -inf3
     lrank = int(0)
     rrank = int(0)
     for p in range(s, s + c):
@@ -766,21 +834,18 @@ def partition_binned(lb: int, nbins: int, max_leaf: int, cost_ratio: float, n_st
         out[q] = prim
         out_lo[q] = lo
         out_hi[q] = hi
-        if (go_left and need0) or (not go_left and need1):
-            off = int(0)
-            nb = nb0
-            clo = clo0
-            sc = sc0
-            if not go_left:
-                off = 48
-                nb = nb1
-                clo = clo1
-                sc = sc1
+        if go_left and need0:
             for a in range(3):
-                b = off + a * nb + bin_of(ce[a], clo[a], sc[a], nb)
-                cnt[b] = cnt[b] + 1
-                blo[b] = wp.min(blo[b], lo)
-                bhi[b] = wp.max(bhi[b], hi)
+                b = a * nb0 + bin_of(ce[a], clo0[a], sc0[a], nb0)
+                cnt0[b] = cnt0[b] + 1
+                blo0[b] = vmin(blo0[b], lo)
+                bhi0[b] = vmax(bhi0[b], hi)
+        elif not go_left and need1:
+            for a in range(3):
+                b = a * nb1 + bin_of(ce[a], clo1[a], sc1[a], nb1)
+                cnt1[b] = cnt1[b] + 1
+                blo1[b] = vmin(blo1[b], lo)
+                bhi1[b] = vmax(bhi1[b], hi)
     if rule == RULE_HALVE:
         # the fallback: exact child bounds first, then a second pass evaluates the children
         halve_child_bounds(left, n_start, n_count, out_lo, out_hi, n_lo, n_hi, n_clo, n_chi)
@@ -793,11 +858,11 @@ def partition_binned(lb: int, nbins: int, max_leaf: int, cost_ratio: float, n_st
                 no_split(kc + j, e_cost, e_axis, e_nleft, e_bin, e_box)
         return
     if need0:
-        sweep_bins(kc, cnt, blo, bhi, 0, nb0, sc0, e_cost, e_axis, e_nleft, e_bin, e_box)
+        sweep_bins(kc, cnt0, blo0, bhi0, 0, nb0, sc0, e_cost, e_axis, e_nleft, e_bin, e_box)
     else:
         no_split(kc, e_cost, e_axis, e_nleft, e_bin, e_box)
     if need1:
-        sweep_bins(kc + 1, cnt, blo, bhi, 48, nb1, sc1, e_cost, e_axis, e_nleft, e_bin, e_box)
+        sweep_bins(kc + 1, cnt1, blo1, bhi1, 0, nb1, sc1, e_cost, e_axis, e_nleft, e_bin, e_box)
     else:
         no_split(kc + 1, e_cost, e_axis, e_nleft, e_bin, e_box)
 
@@ -816,16 +881,15 @@ def subtree_sizes(lb: int, n_child: wp.array(dtype=int), size: wp.array(dtype=in
         size[n] = 1 + size[c] + size[c + 1]
 
 
-@wp.kernel
-def emit_level(lb: int, n_child: wp.array(dtype=int), size: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3),
-               n_hi: wp.array(dtype=wp.vec3), n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
-               dfs: wp.array(dtype=int), level_list: wp.array(dtype=int), nodes: wp.array(dtype=BvhNode),
-               order: wp.array(dtype=int)):
-    """One level, top-down (dfs of this level's nodes is set): the first child follows its parent,
+@wp.func
+def emit_node(n: int, n_child: wp.array(dtype=int), size: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3),
+              n_hi: wp.array(dtype=wp.vec3), n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
+              dfs: wp.array(dtype=int), level_list: wp.array(dtype=int), nodes: wp.array(dtype=BvhNode),
+              order: wp.array(dtype=int)):
+    """Node n, top-down (its dfs slot is set): the first child follows its parent,
     the second follows the first's subtree, and the node goes to its depth-first slot. The child
     with the larger surface goes first: the stackless walk visits it first, and it is the likelier
     occluder for any-hit rays. A leaf's primitives are copied from the list buffer of its level."""
-    n = lb + wp.tid()
     d = dfs[n]
     node = BvhNode()
     node.lo = n_lo[n]
@@ -847,6 +911,42 @@ def emit_level(lb: int, n_child: wp.array(dtype=int), size: wp.array(dtype=int),
         node.first = d + 1 + size[a]  # the second child
         node.skip = d + size[n]
     nodes[d] = node
+
+
+@wp.kernel
+def emit_level(lb: int, n_child: wp.array(dtype=int), size: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3),
+               n_hi: wp.array(dtype=wp.vec3), n_start: wp.array(dtype=int), n_count: wp.array(dtype=int),
+               dfs: wp.array(dtype=int), level_list: wp.array(dtype=int), nodes: wp.array(dtype=BvhNode),
+               order: wp.array(dtype=int)):
+    """One level, top-down."""
+    emit_node(lb + wp.tid(), n_child, size, n_lo, n_hi, n_start, n_count, dfs, level_list, nodes, order)
+
+
+@wp.kernel
+def dfs_serial(num_nodes: int, level_end: wp.array(dtype=int), n_child: wp.array(dtype=int),
+               size: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3), n_hi: wp.array(dtype=wp.vec3),
+               n_start: wp.array(dtype=int), n_count: wp.array(dtype=int), dfs: wp.array(dtype=int),
+               list0: wp.array(dtype=int), list1: wp.array(dtype=int), nodes: wp.array(dtype=BvhNode),
+               order: wp.array(dtype=int)):
+    """One thread (CPU): subtree_sizes and emit_level of all levels in two passes (children have
+    larger breadth-first indices than their parents). Level L's leaves read list L % 2; level L
+    ends at level_end[L]."""
+    for i in range(num_nodes):
+        nd = num_nodes - 1 - i
+        c = n_child[nd]
+        if c < 0:
+            size[nd] = 1
+        else:
+            size[nd] = 1 + size[c] + size[c + 1]
+    dfs[0] = 0
+    level = int(0)
+    for nd in range(num_nodes):
+        while nd >= level_end[level]:
+            level += 1
+        if level % 2 == 0:
+            emit_node(nd, n_child, size, n_lo, n_hi, n_start, n_count, dfs, list0, nodes, order)
+        else:
+            emit_node(nd, n_child, size, n_lo, n_hi, n_start, n_count, dfs, list1, nodes, order)
 
 
 @wp.kernel
@@ -881,6 +981,28 @@ def tree_stats(nodes: wp.array(dtype=BvhNode), cost_ratio: float, sah: wp.array(
 
 
 @wp.func
+def node_box(ray: Ray, lo: wp.vec3, hi: wp.vec3, tmin: float, tmax: float) -> wp.vec2:
+    """geometry.ray_box bit for bit on valid rays, ~25% faster here: the queries reject NaN rays and
+    intervals up front (a finite reciprocal never makes a NaN slab, so no NaN checks), and the
+    swap/compare branches compile better than wp.min/wp.max (measured)."""
+    t0 = tmin
+    t1 = tmax
+    for k in range(3):
+        ta = (lo[k] - ray.o[k]) * ray.inv_d[k]
+        tb = (hi[k] - ray.o[k]) * ray.inv_d[k]
+        if ta > tb:
+            tmp = ta
+            ta = tb
+            tb = tmp
+        tb = tb * SLAB_PAD
+        if ta > t0:
+            t0 = ta
+        if tb < t1:
+            t1 = tb
+    return wp.vec2(t0, t1)
+
+
+@wp.func
 def test_leaf(h: BvhHandle, ray: Ray, node: BvhNode, tmin: float, best: Hit, any_hit: int) -> Hit:
     out = best
     for j in range(node.first, node.first - node.skip):
@@ -910,7 +1032,7 @@ def walk_range(h: BvhHandle, ray: Ray, begin: int, end: int, tmin: float, best: 
     while i < end:
         node = h.nodes[i]
         out.cost += 1
-        b = ray_box(ray, node.lo, node.hi, tmin, out.t)
+        b = node_box(ray, node.lo, node.hi, tmin, out.t)
         if b[0] <= b[1]:
             if node.skip < 0:
                 out = test_leaf(h, ray, node, tmin, out, any_hit)
@@ -938,7 +1060,7 @@ def traverse_ordered(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: 
     best.t = tmax
     root = h.nodes[0]
     best.cost += 1
-    rb = ray_box(ray, root.lo, root.hi, tmin, tmax)
+    rb = node_box(ray, root.lo, root.hi, tmin, tmax)
     if not (rb[0] <= rb[1]):
         return finish(h, best)
     st_i = StackI()
@@ -960,8 +1082,8 @@ def traverse_ordered(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: 
             nl = h.nodes[l]
             nr = h.nodes[r]
             best.cost += 2
-            bl = ray_box(ray, nl.lo, nl.hi, tmin, best.t)
-            br = ray_box(ray, nr.lo, nr.hi, tmin, best.t)
+            bl = node_box(ray, nl.lo, nl.hi, tmin, best.t)
+            br = node_box(ray, nr.lo, nr.hi, tmin, best.t)
             hl = bl[0] <= bl[1]
             hr = br[0] <= br[1]
             if hl and hr:
@@ -996,7 +1118,7 @@ def traverse_heap(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int
     best.t = tmax
     root = h.nodes[0]
     best.cost += 1
-    rb = ray_box(ray, root.lo, root.hi, tmin, tmax)
+    rb = node_box(ray, root.lo, root.hi, tmin, tmax)
     if not (rb[0] <= rb[1]):
         return finish(h, best)
     ht = HeapF()
@@ -1042,7 +1164,7 @@ def traverse_heap(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int
                     ch = node.first
                 cn = h.nodes[ch]
                 best.cost += 1
-                b = ray_box(ray, cn.lo, cn.hi, tmin, best.t)
+                b = node_box(ray, cn.lo, cn.hi, tmin, best.t)
                 if b[0] <= b[1]:
                     if hsize < HEAP_SIZE:
                         # push with sift-up
@@ -1067,7 +1189,7 @@ def traverse_heap(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int
 @wp.func
 def bvh_closest_hit_stackless(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
     ray = make_ray(o, d)
-    if not ray_valid(ray):
+    if not (ray_valid(ray) and tmin <= tmax):
         return empty_hit()
     return traverse_stackless(h, ray, tmin, tmax, 0)
 
@@ -1075,7 +1197,7 @@ def bvh_closest_hit_stackless(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float,
 @wp.func
 def bvh_any_hit_stackless(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
     ray = make_ray(o, d)
-    if not ray_valid(ray):
+    if not (ray_valid(ray) and tmin <= tmax):
         return empty_hit()
     return traverse_stackless(h, ray, tmin, tmax, 1)
 
@@ -1083,7 +1205,7 @@ def bvh_any_hit_stackless(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tma
 @wp.func
 def bvh_closest_hit_ordered(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
     ray = make_ray(o, d)
-    if not ray_valid(ray):
+    if not (ray_valid(ray) and tmin <= tmax):
         return empty_hit()
     return traverse_ordered(h, ray, tmin, tmax, 0)
 
@@ -1091,7 +1213,7 @@ def bvh_closest_hit_ordered(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, t
 @wp.func
 def bvh_any_hit_ordered(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
     ray = make_ray(o, d)
-    if not ray_valid(ray):
+    if not (ray_valid(ray) and tmin <= tmax):
         return empty_hit()
     return traverse_ordered(h, ray, tmin, tmax, 1)
 
@@ -1099,7 +1221,7 @@ def bvh_any_hit_ordered(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax:
 @wp.func
 def bvh_closest_hit_heap(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
     ray = make_ray(o, d)
-    if not ray_valid(ray):
+    if not (ray_valid(ray) and tmin <= tmax):
         return empty_hit()
     return traverse_heap(h, ray, tmin, tmax, 0)
 
@@ -1107,7 +1229,7 @@ def bvh_closest_hit_heap(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax
 @wp.func
 def bvh_any_hit_heap(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
     ray = make_ray(o, d)
-    if not ray_valid(ray):
+    if not (ray_valid(ray) and tmin <= tmax):
         return empty_hit()
     return traverse_heap(h, ray, tmin, tmax, 1)
 

@@ -254,19 +254,24 @@ class BvhAccel(Accel):
                 bin_rule = 1
             else:
                 bin_rule = 1  # evaluated by the previous level's partition_binned
-            replay("split", K.split_nodes, m, [lb, m, level, max_depth, max_leaf, ratio, bin_rule, nlists,
-                                               A["n_count"], A["n_lo"], A["n_hi"], A["n_clo"], A["n_chi"],
-                                               e_cost, e_axis, e_nleft, e_bin, s_rule, s_axis, s_nleft, s_bin,
-                                               do_split], (0, 1, 2))
             if dev.is_cpu:
-                replay("split", K.scan_splits, 1, [m, do_split, child_off], (0,))
+                # one thread anyway: split, scan and emit in one launch (launch overhead per level)
+                replay("split", K.split_level_serial, 1, [lb, le, m, level, max_depth, max_leaf, ratio, bin_rule,
+                                                          nlists, A["n_start"], A["n_count"], A["n_child"], A["n_lo"],
+                                                          A["n_hi"], A["n_clo"], A["n_chi"], e_cost, e_axis, e_nleft,
+                                                          e_bin, e_box, s_rule, s_axis, s_nleft, s_bin, do_split,
+                                                          child_off], (0, 1, 2, 3, 7))
                 nsplit = int(child_off_host[m])  # a view of the CPU array: no copy
             else:
+                replay("split", K.split_nodes, m, [lb, m, level, max_depth, max_leaf, ratio, bin_rule, nlists,
+                                                   A["n_count"], A["n_lo"], A["n_hi"], A["n_clo"], A["n_chi"],
+                                                   e_cost, e_axis, e_nleft, e_bin, s_rule, s_axis, s_nleft, s_bin,
+                                                   do_split], (0, 1, 2, 6))
                 timed("split", wp.utils.array_scan, do_split[:m + 1], child_off[:m + 1], inclusive=False)
                 nsplit = int(child_off[m:m + 1].numpy()[0])
-            replay("split", K.emit_children, m, [lb, le, A["n_start"], A["n_count"], A["n_child"], A["n_lo"],
-                                                 A["n_hi"], A["n_clo"], A["n_chi"], do_split, child_off, s_rule,
-                                                 s_nleft, e_box], (0, 1))
+                replay("split", K.emit_children, m, [lb, le, A["n_start"], A["n_count"], A["n_child"], A["n_lo"],
+                                                     A["n_hi"], A["n_clo"], A["n_chi"], do_split, child_off, s_rule,
+                                                     s_nleft, e_box], (0, 1))
             if nsplit == 0:
                 break
             ms = m * slices
@@ -311,14 +316,20 @@ class BvhAccel(Accel):
         # --- depth-first order: subtree sizes bottom-up, offsets top-down, then scatter
         size = wp.empty(num_nodes, dtype=int, device=dev)
         dfs = wp.zeros(num_nodes, dtype=int, device=dev)
-        for lb, le in reversed(levels):
-            replay("dfs", K.subtree_sizes, le - lb, [lb, A["n_child"], size], (0,))
         nodes = wp.empty(num_nodes, dtype=K.BvhNode, device=dev)
         order = wp.empty(n, dtype=int, device=dev)
-        for level, (lb, le) in enumerate(levels):
-            replay("dfs", K.emit_level, le - lb, [lb, A["n_child"], size, A["n_lo"], A["n_hi"], A["n_start"],
-                                                  A["n_count"], dfs, bufs[level % 2], nodes, order], (0,),
-                   parity=level % 2)
+        if dev.is_cpu:
+            # one thread anyway: all levels in one launch (two launches per level before)
+            level_end = wp.array([le for _, le in levels], dtype=int, device=dev)
+            launch("dfs", K.dfs_serial, 1, [num_nodes, level_end, A["n_child"], size, A["n_lo"], A["n_hi"],
+                                            A["n_start"], A["n_count"], dfs, bufs[0], bufs[1], nodes, order])
+        else:
+            for lb, le in reversed(levels):
+                replay("dfs", K.subtree_sizes, le - lb, [lb, A["n_child"], size], (0,))
+            for level, (lb, le) in enumerate(levels):
+                replay("dfs", K.emit_level, le - lb, [lb, A["n_child"], size, A["n_lo"], A["n_hi"], A["n_start"],
+                                                      A["n_count"], dfs, bufs[level % 2], nodes, order], (0,),
+                       parity=level % 2)
         del bufs, lists, other
 
         # --- triangles in leaf order (one copy, in the layout of triangle_test)

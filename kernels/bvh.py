@@ -981,28 +981,6 @@ def tree_stats(nodes: wp.array(dtype=BvhNode), cost_ratio: float, sah: wp.array(
 
 
 @wp.func
-def node_box(ray: Ray, lo: wp.vec3, hi: wp.vec3, tmin: float, tmax: float) -> wp.vec2:
-    """geometry.ray_box bit for bit on valid rays, ~25% faster here: the queries reject NaN rays and
-    intervals up front (a finite reciprocal never makes a NaN slab, so no NaN checks), and the
-    swap/compare branches compile better than wp.min/wp.max (measured)."""
-    t0 = tmin
-    t1 = tmax
-    for k in range(3):
-        ta = (lo[k] - ray.o[k]) * ray.inv_d[k]
-        tb = (hi[k] - ray.o[k]) * ray.inv_d[k]
-        if ta > tb:
-            tmp = ta
-            ta = tb
-            tb = tmp
-        tb = tb * SLAB_PAD
-        if ta > t0:
-            t0 = ta
-        if tb < t1:
-            t1 = tb
-    return wp.vec2(t0, t1)
-
-
-@wp.func
 def test_leaf(h: BvhHandle, ray: Ray, node: BvhNode, tmin: float, best: Hit, any_hit: int) -> Hit:
     out = best
     for j in range(node.first, node.first - node.skip):
@@ -1032,7 +1010,7 @@ def walk_range(h: BvhHandle, ray: Ray, begin: int, end: int, tmin: float, best: 
     while i < end:
         node = h.nodes[i]
         out.cost += 1
-        b = node_box(ray, node.lo, node.hi, tmin, out.t)
+        b = ray_box(ray, node.lo, node.hi, tmin, out.t)
         if b[0] <= b[1]:
             if node.skip < 0:
                 out = test_leaf(h, ray, node, tmin, out, any_hit)
@@ -1060,7 +1038,7 @@ def traverse_ordered(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: 
     best.t = tmax
     root = h.nodes[0]
     best.cost += 1
-    rb = node_box(ray, root.lo, root.hi, tmin, tmax)
+    rb = ray_box(ray, root.lo, root.hi, tmin, tmax)
     if not (rb[0] <= rb[1]):
         return finish(h, best)
     st_i = StackI()
@@ -1082,8 +1060,8 @@ def traverse_ordered(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: 
             nl = h.nodes[l]
             nr = h.nodes[r]
             best.cost += 2
-            bl = node_box(ray, nl.lo, nl.hi, tmin, best.t)
-            br = node_box(ray, nr.lo, nr.hi, tmin, best.t)
+            bl = ray_box(ray, nl.lo, nl.hi, tmin, best.t)
+            br = ray_box(ray, nr.lo, nr.hi, tmin, best.t)
             hl = bl[0] <= bl[1]
             hr = br[0] <= br[1]
             if hl and hr:
@@ -1118,7 +1096,7 @@ def traverse_heap(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int
     best.t = tmax
     root = h.nodes[0]
     best.cost += 1
-    rb = node_box(ray, root.lo, root.hi, tmin, tmax)
+    rb = ray_box(ray, root.lo, root.hi, tmin, tmax)
     if not (rb[0] <= rb[1]):
         return finish(h, best)
     ht = HeapF()
@@ -1164,7 +1142,7 @@ def traverse_heap(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int
                     ch = node.first
                 cn = h.nodes[ch]
                 best.cost += 1
-                b = node_box(ray, cn.lo, cn.hi, tmin, best.t)
+                b = ray_box(ray, cn.lo, cn.hi, tmin, best.t)
                 if b[0] <= b[1]:
                     if hsize < HEAP_SIZE:
                         # push with sift-up

@@ -225,22 +225,26 @@ def test_prim(tris: Triangles, ray: Ray, prim: int, tmin: float, best: Hit) -> H
 
 @wp.func
 def ray_box(ray: Ray, bmin: wp.vec3, bmax: wp.vec3, tmin: float, tmax: float):
-    """Slab test on the reciprocal direction; returns (t0, t1) clipped to [tmin, tmax];
-    empty (t0 > t1) when missed. t_far is widened by SLAB_PAD (pbrt) so touching is never lost."""
+    """Slab test on the reciprocal direction; returns (t0, t1) clipped to [tmin, tmax], empty
+    (t0 > t1) when missed. t_far is widened by SLAB_PAD (pbrt) so touching is never lost.
+    Precondition: ray_valid(ray) (queries check it first). A finite reciprocal then never makes a NaN
+    slab, so there are no per-axis NaN checks; compare-and-swap compiles better than wp.min/max."""
     t0 = tmin
     t1 = tmax
     for k in range(3):
         ta = (bmin[k] - ray.o[k]) * ray.inv_d[k]
         tb = (bmax[k] - ray.o[k]) * ray.inv_d[k]
-        tn = wp.min(ta, tb)
-        tf = wp.max(ta, tb) * SLAB_PAD
-        # NaN (0 * BIG_INV cannot happen; NaN origins can) makes the comparisons false -> empty
-        if tn > t0:
-            t0 = tn
-        if tf < t1:
-            t1 = tf
-        if not (tn == tn and tf == tf):
-            t0 = INF
+        if ta > tb:
+            tmp = ta
+            ta = tb
+            tb = tmp
+        tb = tb * SLAB_PAD
+        if ta > t0:
+            t0 = ta
+        if tb < t1:
+            t1 = tb
+    if not (t0 <= t1):  # a miss, or a NaN interval: one canonical empty result
+        return wp.vec2(INF, -INF)
     return wp.vec2(t0, t1)
 
 

@@ -307,43 +307,6 @@ def test_fast_triangle_test_matches_brute_force_fast(traversal, soup):
             assert np.array_equal(h.prim, r.prim) and np.array_equal(h.t, r.t)
 
 
-@wp.kernel
-def both_box_tests(o: wp.array(dtype=wp.vec3), d: wp.array(dtype=wp.vec3), lo: wp.array(dtype=wp.vec3),
-                   hi: wp.array(dtype=wp.vec3), tmax: wp.array(dtype=float), ours: wp.array(dtype=wp.vec2),
-                   ref: wp.array(dtype=wp.vec2)):
-    i = wp.tid()
-    ray = K.make_ray(o[i], d[i])
-    ours[i] = K.node_box(ray, lo[i], hi[i], 0.0, tmax[i])
-    ref[i] = K.ray_box(ray, lo[i], hi[i], 0.0, tmax[i])
-
-
-def test_node_box_matches_geometry_ray_box():
-    """The traversals' branch-free slab test gives geometry.ray_box's interval bit for bit on valid
-    rays: random, axis-parallel (+-0 and tiny components), origins on box faces, flat boxes."""
-    rng = np.random.default_rng(SEED)
-    n = 20000
-    lo = rng.normal(size=(n, 3)).astype(np.float32)
-    hi = lo + np.abs(rng.normal(size=(n, 3))).astype(np.float32)
-    flat = rng.random(n) < 0.2
-    hi[flat, 1] = lo[flat, 1]  # zero thickness
-    o = rng.normal(scale=2.0, size=(n, 3)).astype(np.float32)
-    on_face = rng.random(n) < 0.2
-    o[on_face, 0] = lo[on_face, 0]
-    d = random_dirs(rng, n)
-    special = rng.random(n) < 0.3
-    k = rng.integers(0, 3, n)
-    d[special, k[special]] = rng.choice(np.array([0.0, -0.0, 1e-31, -1e-31, 1e-20], np.float32), special.sum())
-    tmax = np.where(rng.random(n) < 0.5, np.inf, rng.random(n) * 4).astype(np.float32)
-    arrs = [wp.array(x, dtype=wp.vec3) for x in (o, d, lo, hi)]
-    ours = wp.empty(n, dtype=wp.vec2)
-    ref = wp.empty(n, dtype=wp.vec2)
-    wp.launch(both_box_tests, n, arrs + [wp.array(tmax, dtype=float), ours, ref])
-    a, b = ours.numpy(), ref.numpy()
-    assert np.array_equal(a.view(np.uint32), b.view(np.uint32))
-    hit = b[:, 0] <= b[:, 1]
-    assert 0.01 < hit.mean() < 0.99  # both outcomes exercised
-
-
 @pytest.mark.parametrize("traversal", TRAVERSALS)
 def test_empty_interval_is_miss(traversal, soup):
     """tmin > tmax (unvalidated) is a miss for closest and any hit."""

@@ -251,26 +251,21 @@ def k_top_filter(verts: wp.array(dtype=wp.vec3), info: GridInfo, lvl_lo: wp.arra
     c = ref_cell[i]
     lo = lvl_lo[c]
     s = 1 << info.shift
-    if not tri_overlaps_cell(verts, info, ref_prim[i], lo, lo + wp.vec3i(s, s, s)):
+    hi = lo + wp.vec3i(s, s, s)
+    p = ref_prim[i]
+    # a vertex inside the closed box decides it without the SAT (the SAT accepts it too)
+    bl, bh = cell_box(info, lo, hi)
+    for t in range(3):
+        q = verts[3 * p + t]
+        if q[0] >= bl[0] and q[0] <= bh[0] and q[1] >= bl[1] and q[1] <= bh[1]:
+            if q[2] >= bl[2] and q[2] <= bh[2]:
+                return
+    if not tri_overlaps_cell(verts, info, p, lo, hi):
         ref_cell[i] = -1  # dead: flows through the level loop and is dropped there
 
 
 # ---------------------------------------------------------------------------------------------
 # pass 3: octree levels
-
-
-@wp.kernel
-def k_mark_split(info: GridInfo, ref_cell: wp.array(dtype=int), lvl_lo: wp.array(dtype=wp.vec3i),
-                 remaining: wp.array(dtype=int), split: wp.array(dtype=int)):
-    i = wp.tid()
-    c = ref_cell[i]
-    if c < 0:
-        return
-    lo = lvl_lo[c]
-    s = info.shift
-    top = (lo[0] >> s) + info.dims[0] * ((lo[1] >> s) + info.dims[1] * (lo[2] >> s))
-    if remaining[top] > 0:
-        split[c] = 1  # concurrent writers store the same value
 
 
 @wp.kernel
@@ -282,21 +277,28 @@ def k_dec_remaining(remaining: wp.array(dtype=int)):
 @wp.kernel
 def k_classify(verts: wp.array(dtype=wp.vec3), info: GridInfo, ref_prim: wp.array(dtype=int),
                ref_cell: wp.array(dtype=int), lvl_lo: wp.array(dtype=wp.vec3i), half: int,
-               split: wp.array(dtype=int), kept: wp.array(dtype=int), mask: wp.array(dtype=int),
-               nchild: wp.array(dtype=int)):
-    """Kept flag (live ref of a leaf) or the mask of children the triangle really overlaps."""
+               remaining: wp.array(dtype=int), split: wp.array(dtype=int), kept: wp.array(dtype=int),
+               mask: wp.array(dtype=int), nchild: wp.array(dtype=int), n: int):
+    """Marks the cells that split (a live ref and depth left in their top cell) and gives each ref
+    its kept flag (live ref of a leaf) or the mask of children the triangle really overlaps."""
     i = wp.tid()
+    if i == 0:
+        kept[n] = 0  # the scans read one entry past the refs
+        nchild[n] = 0
     c = ref_cell[i]
     kept[i] = 0
     mask[i] = 0
     nchild[i] = 0
     if c < 0:
         return
-    if split[c] == 0:
+    lo = lvl_lo[c]
+    s = info.shift
+    top = (lo[0] >> s) + info.dims[0] * ((lo[1] >> s) + info.dims[1] * (lo[2] >> s))
+    if remaining[top] <= 0:
         kept[i] = 1
         return
+    split[c] = 1  # concurrent writers store the same value
     p = ref_prim[i]
-    lo = lvl_lo[c]
     tl, th = tri_bounds(verts, p)
     # half-space pruning against the mid-planes, with the SAT's slack so it never prunes more
     lower = wp.vec3i(1, 1, 1)
@@ -423,29 +425,47 @@ def k_build_map_cells(g_lo: wp.array(dtype=wp.vec3i), g_side: wp.array(dtype=int
 
 
 @wp.kernel
-def k_ref_keys(kept_cell: wp.array(dtype=int), cid: wp.array(dtype=int), keys: wp.array(dtype=int)):
+def k_ref_counts(kept_cell: wp.array(dtype=int), cid: wp.array(dtype=int), counts: wp.array(dtype=int)):
     i = wp.tid()
-    keys[i] = cid[kept_cell[i]]
+    wp.atomic_add(counts, cid[kept_cell[i]], 1)
 
 
 @wp.kernel
-def k_ref_counts(keys: wp.array(dtype=int), counts: wp.array(dtype=int)):
+def k_ref_scatter(kept_prim: wp.array(dtype=int), kept_cell: wp.array(dtype=int), cid: wp.array(dtype=int),
+                  first: wp.array(dtype=int), fill: wp.array(dtype=int), refs: wp.array(dtype=int)):
+    """Counting sort by cell; the slot order within a cell is whatever the atomics give, k_ref_ranges
+    sorts each cell's (unique) primitives, so the result does not depend on it."""
     i = wp.tid()
-    wp.atomic_add(counts, keys[i], 1)
+    c = cid[kept_cell[i]]
+    refs[first[c] + wp.atomic_add(fill, c, 1)] = kept_prim[i]
 
 
 @wp.kernel
-def k_ref_ranges(first: wp.array(dtype=int), counts: wp.array(dtype=int), cell_lo: wp.array(dtype=wp.vec4i),
-                 cell_hi: wp.array(dtype=wp.vec4i)):
-    # refs are sorted by cell, so ranges are the scan of the counts (empty cells included: the
-    # ranges stay contiguous, which the compact encoding relies on)
+def k_ref_ranges(first: wp.array(dtype=int), cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.vec4i),
+                 refs: wp.array(dtype=int), bad: wp.array(dtype=int)):
+    # ranges are the scan of the counts (empty cells included: the ranges stay contiguous, which the
+    # compact encoding relies on)
     c = wp.tid()
+    a = first[c]
+    b = first[c + 1]
     v = cell_lo[c]
-    v[3] = first[c]
+    v[3] = a
     cell_lo[c] = v
     u = cell_hi[c]
-    u[3] = first[c] + counts[c]
+    u[3] = b
     cell_hi[c] = u
+    # insertion sort: linear when the scatter kept the level order (ascending), as on the CPU
+    for i in range(a + 1, b):
+        x = refs[i]
+        j = i - 1
+        while j >= a and refs[j] > x:
+            refs[j + 1] = refs[j]
+            j -= 1
+        refs[j + 1] = x
+    # the build's ascending check, fused: sorted, so only a duplicate can break strict order
+    for i in range(a + 1, b):
+        if refs[i - 1] >= refs[i]:
+            wp.atomic_add(bad, 0, 1)
 
 
 @wp.kernel
@@ -507,9 +527,13 @@ def k_merge_propose(info: GridInfo, voxel_map: wp.array(dtype=int), cell_lo: wp.
     if rp[axis] >= 0:
         if stamp[nb[axis]] < rp[axis]:  # neighbour unchanged since the rejection
             return  # same pair as when it was rejected
-    q = wp.vec3i(lo[0], lo[1], lo[2])
-    q[axis] = hi[axis]
-    m = lookup(voxel_map, info, q)
+    # nb[axis] >= 0: the owner of q recorded while c had its current box (a changed cell gets -1),
+    # kept current by k_remap_nbr, so it equals the lookup and saves the octree walk
+    m = nb[axis]
+    if m < 0:
+        q = wp.vec3i(lo[0], lo[1], lo[2])
+        q[axis] = hi[axis]
+        m = lookup(voxel_map, info, q)
     # recorded now, undone below if accepted (an accepted proposer always changes this pass)
     rp[axis] = pass_id
     nb[axis] = m
@@ -546,11 +570,25 @@ def k_merge_propose(info: GridInfo, voxel_map: wp.array(dtype=int), cell_lo: wp.
 
 
 @wp.kernel
+def k_merge_init(prv: wp.array(dtype=int), partner: wp.array(dtype=int), absorbed: wp.array(dtype=int),
+                 stamp: wp.array(dtype=int), rejpass: wp.array(dtype=wp.vec3i), nbr: wp.array(dtype=wp.vec3i)):
+    c = wp.tid()
+    prv[c] = -1
+    partner[c] = -1
+    absorbed[c] = 0
+    stamp[c] = 0
+    rejpass[c] = wp.vec3i(-1, -1, -1)
+    nbr[c] = wp.vec3i(-1, -1, -1)
+
+
+@wp.kernel
 def k_merge_match(nxt: wp.array(dtype=int), prv: wp.array(dtype=int), partner: wp.array(dtype=int),
                   absorbed: wp.array(dtype=int)):
     """Chain heads walk their chain and pair positions (0,1), (2,3), ...: disjoint pairs."""
     c = wp.tid()
-    if prv[c] >= 0 or nxt[c] < 0:
+    pc = prv[c]
+    prv[c] = -1  # reset for the next pass (only this thread reads prv[c])
+    if pc >= 0 or nxt[c] < 0:
         return
     cur = c
     while cur >= 0:
@@ -565,8 +603,11 @@ def k_merge_match(nxt: wp.array(dtype=int), prv: wp.array(dtype=int), partner: w
 @wp.kernel
 def k_merge_sizes(cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.vec4i), partner: wp.array(dtype=int),
                   absorbed: wp.array(dtype=int), ucount: wp.array(dtype=int), keep: wp.array(dtype=int),
-                  newcount: wp.array(dtype=int)):
+                  newcount: wp.array(dtype=int), n: int):
     c = wp.tid()
+    if c == 0:
+        keep[n] = 0  # reused buffers: the scans read one entry past the cells
+        newcount[n] = 0
     if absorbed[c] != 0:
         keep[c] = 0
         newcount[c] = 0
@@ -587,10 +628,13 @@ def k_merge_emit(cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.v
                  out_rejpass: wp.array(dtype=wp.vec3i), out_nbr: wp.array(dtype=wp.vec3i)):
     c = wp.tid()
     if absorbed[c] != 0:
+        absorbed[c] = 0  # reset for the next pass (only this thread reads it here)
         return
     nid = new_index[c]
     new_id[c] = nid
-    if partner[c] < 0:
+    p = partner[c]
+    partner[c] = -1
+    if p < 0:
         out_stamp[nid] = stamp[c]
         out_rejpass[nid] = rejpass[c]
         out_nbr[nid] = nbr[c]  # old ids: remapped by k_remap_nbr once new_id is complete
@@ -601,7 +645,6 @@ def k_merge_emit(cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.v
     o = ref_base + ref_off[c]
     l4 = cell_lo[c]
     h4 = cell_hi[c]
-    p = partner[c]
     if p < 0:
         # refs stay where they are in the pool (compacted once after the last pass)
         out_lo[nid] = l4
@@ -644,13 +687,18 @@ def k_cell_counts(cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.
 
 @wp.kernel
 def k_compact_refs(cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.vec4i), refs: wp.array(dtype=int),
-                   first: wp.array(dtype=int), out_refs: wp.array(dtype=int)):
+                   first: wp.array(dtype=int), out_refs: wp.array(dtype=int), bad: wp.array(dtype=int)):
     c = wp.tid()
     l4 = cell_lo[c]
     h4 = cell_hi[c]
     o = first[c]
+    prev = int(-1)
     for i in range(l4[3], h4[3]):
-        out_refs[o + i - l4[3]] = refs[i]
+        x = refs[i]
+        if x <= prev:  # the merge's ascending check, fused (refs are >= 0)
+            wp.atomic_add(bad, 0, 1)
+        prev = x
+        out_refs[o + i - l4[3]] = x
     cell_lo[c] = wp.vec4i(l4[0], l4[1], l4[2], o)
     cell_hi[c] = wp.vec4i(h4[0], h4[1], h4[2], o + h4[3] - l4[3])
 
@@ -738,43 +786,31 @@ def k_flat_top(voxel_map: wp.array(dtype=int), depth: wp.array(dtype=int), node_
     out_map[i] = flat_word(voxel_map, depth, node_off, i, max_span)
 
 
-@wp.func
-def upper_bound(offsets: wp.array(dtype=int), n: int, x: int) -> int:
-    """First index i in [0, n] with offsets[i] > x (offsets ascending)."""
-    lo = int(0)
-    hi = n
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if offsets[mid] <= x:
-            lo = mid + 1
-        else:
-            hi = mid
-    return lo
-
-
 @wp.kernel
 def k_flat_fill(voxel_map: wp.array(dtype=int), depth: wp.array(dtype=int), node_off: wp.array(dtype=int),
-                start: int, count: int, scanned: wp.array(dtype=int), max_span: int, out_map: wp.array(dtype=int)):
-    """One thread per output word of the level's nodes: find the node by binary search over the
-    scanned node sizes, then walk d octree steps from it."""
-    s = wp.tid()
-    c = upper_bound(scanned, count, s) - 1
-    slot = s - scanned[c]
+                start: int, max_span: int, out_map: wp.array(dtype=int)):
+    """One thread per node of the level (no search for the node of a word): each of its 8^d output
+    words walks d octree steps from it."""
+    c = wp.tid()
     i = start + c
+    if span_of(voxel_map[i]) == 0:
+        return
     d = wp.min(depth[i], max_span)
-    cur = i
-    x = int(0)
-    y = int(0)
-    z = int(0)
-    for k in range(d):
-        digit = (slot >> (3 * (d - 1 - k))) & 7
-        x = (x << 1) | (digit & 1)
-        y = (y << 1) | ((digit >> 1) & 1)
-        z = (z << 1) | (digit >> 2)
-        w = voxel_map[cur]
-        if span_of(w) != 0:  # shallower branches replicate their leaf into every slot they cover
-            cur = target_of(w) + digit
-    out_map[node_off[i] + x + ((y + (z << d)) << d)] = flat_word(voxel_map, depth, node_off, cur, max_span)
+    base = node_off[i]
+    for slot in range(1 << (3 * d)):
+        cur = i
+        x = int(0)
+        y = int(0)
+        z = int(0)
+        for k in range(d):
+            digit = (slot >> (3 * (d - 1 - k))) & 7
+            x = (x << 1) | (digit & 1)
+            y = (y << 1) | ((digit >> 1) & 1)
+            z = (z << 1) | (digit >> 2)
+            w = voxel_map[cur]
+            if span_of(w) != 0:  # shallower branches replicate their leaf into every slot they cover
+                cur = target_of(w) + digit
+        out_map[base + x + ((y + (z << d)) << d)] = flat_word(voxel_map, depth, node_off, cur, max_span)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -798,8 +834,8 @@ def is_subset(refs: wp.array(dtype=int), a0: int, a1: int, b0: int, b1: int) -> 
 
 
 @wp.func
-def expand_dir(info: GridInfo, voxel_map: wp.array(dtype=int), cell_lo: wp.array(dtype=wp.vec4i),
-               cell_hi: wp.array(dtype=wp.vec4i), refs: wp.array(dtype=int), tri_lo: wp.array(dtype=wp.vec3),
+def expand_dir(info: GridInfo, voxel_map: wp.array(dtype=int), box: wp.array(dtype=wp.vec4i),
+               refs: wp.array(dtype=int), tri_lo: wp.array(dtype=wp.vec3),
                tri_hi: wp.array(dtype=wp.vec3), lo: wp.vec3i, hi: wp.vec3i, r0: int, r1: int, axis: int,
                positive: int, subset_only: int):
     """Returns (d, dmax): how far the face on side `positive` of axis may move, and the layer limit."""
@@ -822,8 +858,8 @@ def expand_dir(info: GridInfo, voxel_map: wp.array(dtype=int), cell_lo: wp.array
             q[b] = i
             q[e] = j
             m = lookup(voxel_map, info, q)
-            ml4 = cell_lo[m]
-            mh4 = cell_hi[m]
+            ml4 = box[2 * m]
+            mh4 = box[2 * m + 1]
             if positive != 0:
                 dmax = wp.min(dmax, mh4[axis] - hi[axis])
             else:
@@ -861,38 +897,66 @@ def expand_dir(info: GridInfo, voxel_map: wp.array(dtype=int), cell_lo: wp.array
 
 
 @wp.kernel
-def k_expand_axis(info: GridInfo, voxel_map: wp.array(dtype=int), cell_lo: wp.array(dtype=wp.vec4i),
-                  cell_hi: wp.array(dtype=wp.vec4i), refs: wp.array(dtype=int), tri_lo: wp.array(dtype=wp.vec3),
-                  tri_hi: wp.array(dtype=wp.vec3), axis: int, subset_only: int, retry: wp.array(dtype=int),
-                  out_lo: wp.array(dtype=wp.vec4i), out_hi: wp.array(dtype=wp.vec4i)):
+def k_expand_axis(info: GridInfo, voxel_map: wp.array(dtype=int), box: wp.array(dtype=wp.vec4i),
+                  refs: wp.array(dtype=int), tri_lo: wp.array(dtype=wp.vec3),
+                  tri_hi: wp.array(dtype=wp.vec3), axis: int, subset_only: int, face_memo: int,
+                  retry: wp.array(dtype=int), out_box: wp.array(dtype=wp.vec4i)):
+    """retry bits 0..2: axis may still grow; bits 3 + 2*axis + side (subset rule only): that face is
+    blocked for good. A blocked face met a neighbour whose refs are not a subset; every voxel inside
+    any cell's box is owned by a cell with a subset of its refs (the rule keeps this), so the walk
+    over the face, which only grows sideways, meets such a neighbour again: skipping it is exact."""
     c = wp.tid()
-    l4 = cell_lo[c]
-    h4 = cell_hi[c]
+    # boxes as (lo, hi) pairs: a neighbour's box is one cache line, not two
+    l4 = box[2 * c]
+    h4 = box[2 * c + 1]
     # copy through (double buffering): a skipped cell keeps its current box
-    out_lo[c] = l4
-    out_hi[c] = h4
+    out_box[2 * c] = l4
+    out_box[2 * c + 1] = h4
+    bits = retry[c]
     bit = 1 << axis
-    if (retry[c] & bit) == 0:
+    if (bits & bit) == 0:
         return
     lo = xyz(l4)
     hi = xyz(h4)
     again = False
-    if hi[axis] < info.vres[axis]:
-        d, dmax = expand_dir(info, voxel_map, cell_lo, cell_hi, refs, tri_lo, tri_hi, lo, hi, l4[3], h4[3], axis, 1,
+    bpos = 1 << (3 + 2 * axis)
+    bneg = bpos << 1
+    if hi[axis] < info.vres[axis] and (bits & bpos) == 0:
+        d, dmax = expand_dir(info, voxel_map, box, refs, tri_lo, tri_hi, lo, hi, l4[3], h4[3], axis, 1,
                              subset_only)
         h4[axis] = hi[axis] + d
         if d == dmax:
             again = True
-    if lo[axis] > 0:
-        d, dmax = expand_dir(info, voxel_map, cell_lo, cell_hi, refs, tri_lo, tri_hi, lo, hi, l4[3], h4[3], axis, 0,
+        elif d == 0 and face_memo != 0:
+            bits = bits | bpos
+    if lo[axis] > 0 and (bits & bneg) == 0:
+        d, dmax = expand_dir(info, voxel_map, box, refs, tri_lo, tri_hi, lo, hi, l4[3], h4[3], axis, 0,
                              subset_only)
         l4[axis] = lo[axis] - d
         if d == dmax:
             again = True
-    out_lo[c] = l4
-    out_hi[c] = h4
+        elif d == 0 and face_memo != 0:
+            bits = bits | bneg
+    out_box[2 * c] = l4
+    out_box[2 * c + 1] = h4
     if not again:
-        retry[c] = retry[c] & (7 - bit)
+        bits = bits & ~bit
+    retry[c] = bits
+
+
+@wp.kernel
+def k_pack_boxes(cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.vec4i), box: wp.array(dtype=wp.vec4i)):
+    c = wp.tid()
+    box[2 * c] = cell_lo[c]
+    box[2 * c + 1] = cell_hi[c]
+
+
+@wp.kernel
+def k_unpack_boxes(box: wp.array(dtype=wp.vec4i), cell_lo: wp.array(dtype=wp.vec4i),
+                   cell_hi: wp.array(dtype=wp.vec4i)):
+    c = wp.tid()
+    cell_lo[c] = box[2 * c]
+    cell_hi[c] = box[2 * c + 1]
 
 
 @wp.kernel

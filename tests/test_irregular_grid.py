@@ -200,6 +200,33 @@ def test_merge_memo_same_result(scenes):
             assert np.array_equal(a.stages["merge"][k], b.stages["merge"][k]), k
 
 
+def test_expansion_memo_same_result(scenes):
+    """Skipping faces found blocked (subset rule) only saves work: every expansion pass is the same."""
+    for name in ("soup", "room", "slivers", "flat"):
+        a = build(scenes[name])
+        b = build(scenes[name], expansion_memo=False)
+        for k in a.arrays:
+            assert np.array_equal(a.arrays[k].numpy(), b.arrays[k].numpy()), (name, k)
+        for st in (s for s in a.stages if s.startswith("expand")):
+            for k in ("cell_lo", "cell_hi"):
+                assert np.array_equal(a.stages[st][k], b.stages[st][k]), (name, st, k)
+
+
+@pytest.mark.parametrize("name", ["soup", "room", "slivers"])
+def test_concat_matches_reference_sort(scenes, name):
+    """The counting sort of the concatenation equals a stable sort by cell of the levels' kept refs
+    (the reference the radix-sort version computed), ranges included."""
+    acc = build(scenes[name])
+    ci = acc.concat_input
+    keys = ci["cid"][ci["word"]]
+    order = np.argsort(keys, kind="stable")
+    st = acc.stages["build"]
+    n = len(st["cell_lo"])
+    assert np.array_equal(st["refs"][: len(order)], ci["prim"][order])
+    first = np.concatenate([[0], np.cumsum(np.bincount(keys, minlength=n))])
+    assert np.array_equal(st["cell_lo"][:, 3], first[:-1]) and np.array_equal(st["cell_hi"][:, 3], first[1:])
+
+
 def test_builds_identical(scenes):
     for name in ("soup", "room"):
         a = build(scenes[name])

@@ -60,7 +60,8 @@ class IrregularGridAccel(Accel):
     ``top_density`` / ``second_density`` (override the preset), ``merge_alpha`` (merge rounds go on
     while a round keeps fewer than alpha of the cells; <= 0 disables merging), ``flatten`` and
     ``flatten_span`` (octree levels per voxel-map node, 1..3), ``expansion_passes``,
-    ``expansion_subset_only`` (False: the more precise bbox-capped rule), ``compress`` (16-byte
+    ``expansion_subset_only`` (False: the more precise bbox-capped rule), ``expansion_memo`` (skip
+    faces found blocked; False re-walks them, same result), ``compress`` (16-byte
     cells where the virtual resolution allows), ``max_memory_bytes``, ``keep_stages`` (tests).
 
     ``stats``: per-pass ``pass_seconds``; ``cells``, ``refs``, ``map_words``, ``shift`` (S),
@@ -82,6 +83,7 @@ class IrregularGridAccel(Accel):
             "flatten_span": 3,  # octree levels per flattened map node (1..3; 1 = compacted octree)
             "expansion_passes": 3,
             "expansion_subset_only": True,
+            "expansion_memo": True,  # subset rule: never re-walk a face found blocked (same result, faster)
             "compress": True,  # 16-byte cells where V < 65536 per axis (§2.8), else 32-byte cells
             "max_memory_bytes": 8 << 30,
             "keep_stages": False,  # tests: numpy snapshots of cells/refs/map after every pass
@@ -111,7 +113,7 @@ class IrregularGridAccel(Accel):
         e = self.param("expansion_passes")
         if isinstance(e, bool) or not isinstance(e, int) or e < 0:
             raise ValueError(f"expansion_passes must be an int >= 0, got {e!r}")
-        for name in ("expansion_subset_only", "flatten", "keep_stages", "compress", "merge_memo"):
+        for name in ("expansion_subset_only", "flatten", "keep_stages", "compress", "merge_memo", "expansion_memo"):
             if not isinstance(self.param(name), bool):
                 raise TypeError(f"{name} must be a bool")
         m = self.param("max_memory_bytes")
@@ -303,19 +305,19 @@ class IrregularGridAccel(Accel):
         offset = 0
         while True:
             split = wp.zeros(ncells + 1, dtype=int, device=dev)
+            alloc = wp.empty if nrefs > 0 else wp.zeros  # k_classify writes every entry
+            kflag = alloc(nrefs + 1, dtype=int, device=dev)
+            mask = alloc(nrefs + 1, dtype=int, device=dev)
+            nchild = alloc(nrefs + 1, dtype=int, device=dev)
+            half = side // 2
             if nrefs > 0:
-                self._launch(K.k_mark_split, nrefs, [info, ref_cell, lvl_lo, remaining, split])
+                # marks the splitting cells too (before `remaining` counts this level down)
+                self._launch(K.k_classify, nrefs, [verts, info, ref_prim, ref_cell, lvl_lo, half, remaining, split,
+                                                    kflag, mask, nchild, nrefs])
             self._launch(K.k_dec_remaining, self._ntop, [remaining])
             split_off, nsplit = _scan(split, ncells)
             if nsplit > 0:
                 self._mem_check("octree level", 8 * nsplit * 40 + nrefs * 40)
-            kflag = wp.zeros(nrefs + 1, dtype=int, device=dev)
-            mask = wp.zeros(nrefs + 1, dtype=int, device=dev)
-            nchild = wp.zeros(nrefs + 1, dtype=int, device=dev)
-            half = side // 2
-            if nrefs > 0:
-                self._launch(K.k_classify, nrefs, [verts, info, ref_prim, ref_cell, lvl_lo, half, split, kflag, mask,
-                                                    nchild])
             kept_off, nkept = _scan(kflag, nrefs)
             child_off, nchildren = _scan(nchild, nrefs)
             out_prim = wp.empty(max(nkept, 1), dtype=int, device=dev)
@@ -352,33 +354,38 @@ class IrregularGridAccel(Accel):
                                                        g_leaf, g_child])
         cid, ncells = _scan(g_leaf, words)
         voxel_map = wp.empty(words, dtype=int, device=dev)
-        cell_lo = wp.zeros(ncells, dtype=wp.vec4i, device=dev)
-        cell_hi = wp.zeros(ncells, dtype=wp.vec4i, device=dev)
+        # every cell is a leaf word: k_build_map_cells writes all of them, ranges included
+        cell_lo = wp.empty(ncells, dtype=wp.vec4i, device=dev)
+        cell_hi = wp.empty(ncells, dtype=wp.vec4i, device=dev)
         self._launch(K.k_build_map_cells, words, [g_lo, g_side, g_leaf, g_child, cid, voxel_map, cell_lo, cell_hi])
         nrefs = sum(k[2] for k in kept)
-        keys = wp.empty(max(2 * nrefs, 2), dtype=int, device=dev)
-        vals = wp.empty(max(2 * nrefs, 2), dtype=int, device=dev)
-        gcell = wp.empty(max(nrefs, 1), dtype=int, device=dev)
-        o = 0
-        for prim, cell, cnt in kept:
-            if cnt:
-                wp.copy(vals, prim, dest_offset=o, count=cnt)
-                wp.copy(gcell, cell, dest_offset=o, count=cnt)
-                o += cnt
-        refs = wp.empty(max(nrefs, 1), dtype=int, device=dev)
+        if self.param("keep_stages"):  # tests: the input of the counting sort, for a reference sort
+            self.concat_input = {"prim": np.concatenate([k[0].numpy()[: k[2]] for k in kept]),
+                                 "word": np.concatenate([k[1].numpy()[: k[2]] for k in kept]),
+                                 "cid": cid.numpy()[:words].copy()}
+        # with merging on, the refs live at the start of the merge pool (unions are appended to it)
+        cap = max(nrefs, 1) if float(self.param("merge_alpha")) <= 0.0 else 3 * nrefs + 1024
+        self._pool = wp.empty(cap, dtype=int, device=dev)
+        refs = self._pool[: max(nrefs, 1)]
         if nrefs > 0:
-            self._launch(K.k_ref_keys, nrefs, [gcell, cid, keys])
-            # stable: refs of a cell come from one level, already ascending by primitive
-            wp.utils.radix_sort_pairs(keys, vals, nrefs, end_bit=max(1, int(ncells).bit_length()))
+            # counting sort straight from each level's kept refs (no concatenation, no radix sort)
             counts = wp.zeros(ncells + 1, dtype=int, device=dev)
-            self._launch(K.k_ref_counts, nrefs, [keys, counts])
+            for prim, cell, cnt in kept:
+                if cnt:
+                    self._launch(K.k_ref_counts, cnt, [cell, cid, counts])
             first, _ = _scan(counts, ncells)
-            self._launch(K.k_ref_ranges, ncells, [first, counts, cell_lo, cell_hi])
-            wp.copy(refs, vals, count=nrefs)
+            fill = wp.zeros(ncells, dtype=int, device=dev)
+            for prim, cell, cnt in kept:
+                if cnt:
+                    self._launch(K.k_ref_scatter, cnt, [prim, cell, cid, first, fill, refs])
+            bad = wp.zeros(1, dtype=int, device=dev)
+            self._launch(K.k_ref_ranges, ncells, [first, cell_lo, cell_hi, refs, bad])
+            nbad = int(bad.numpy()[0])
+            if nbad:
+                raise RuntimeError(f"irregular_grid: {nbad} references out of order after build (build bug)")
         self._map, self._cell_lo, self._cell_hi, self._refs = voxel_map, cell_lo, cell_hi, refs
         self._num_cells, self._num_refs = ncells, nrefs
         self._level_words = [(lv[5], lv[3]) for lv in levels]
-        self._check_ascending("build")
 
     def _check_ascending(self, where):
         bad = wp.zeros(1, dtype=int, device=self.device)
@@ -393,17 +400,31 @@ class IrregularGridAccel(Accel):
         self.stats["merge_rounds"] = 0
         self.stats["merge_passes_cells"] = []
         if alpha <= 0.0:
+            self._pool = None
             return
         rounds = 0
         dev = self.device
         n = self._num_cells
+        # every per-pass buffer is allocated once at the initial cell count (cells only shrink) and
+        # used through views; the kernels reset what the next pass expects (prv, partner, absorbed)
+        self._mb = {k: wp.empty(n, dtype=int, device=dev) for k in ("nxt", "prv", "ucount", "partner", "absorbed",
+                                                                     "new_id")}
+        for k in ("keep", "newcount", "new_index", "ref_off"):
+            self._mb[k] = wp.empty(n + 1, dtype=int, device=dev)
+        # double buffers (current, next) of the per-cell state
+        self._mdb = {"lo": (self._cell_lo, wp.empty(n, dtype=wp.vec4i, device=dev)),
+                     "hi": (self._cell_hi, wp.empty(n, dtype=wp.vec4i, device=dev))}
+        for k, t in (("stamp", int), ("rejpass", wp.vec3i), ("nbr", wp.vec3i)):
+            self._mdb[k] = (wp.empty(n, dtype=t, device=dev), wp.empty(n, dtype=t, device=dev))
+        self._launch(K.k_merge_init, n, [self._mb["prv"], self._mb["partner"], self._mb["absorbed"],
+                                         self._mdb["stamp"][0], self._mdb["rejpass"][0], self._mdb["nbr"][0]])
         # per-cell memory of rejected proposals (see k_merge_propose)
-        self._stamp = wp.zeros(n, dtype=int, device=dev)
-        self._rejpass = wp.full(n, wp.vec3i(-1, -1, -1), dtype=wp.vec3i, device=dev)
-        self._nbr = wp.full(n, wp.vec3i(-1, -1, -1), dtype=wp.vec3i, device=dev)
+        self._stamp = self._mdb["stamp"][0]
+        self._rejpass = self._mdb["rejpass"][0]
+        self._nbr = self._mdb["nbr"][0]
         self._pass_id = 0
         self._merged_any = False
-        self._pool_size = self._num_refs
+        self._pool_size = self._num_refs  # self._pool: from _concat, grown geometrically
         while True:
             before = self._num_cells
             sched = (1 << (rounds + 1)) - 1 if rounds <= 3 else 0
@@ -416,10 +437,18 @@ class IrregularGridAccel(Accel):
             if not (self._num_cells < alpha * before):
                 break
         self.stats["merge_rounds"] = rounds
-        self._stamp = self._rejpass = self._nbr = None
         if self._merged_any:
-            self._compact_refs()
-        self._check_ascending("merge")
+            # exact-size arrays (views of the n-sized buffers would keep the buffers alive)
+            self._cell_lo = wp.clone(self._cell_lo)
+            self._cell_hi = wp.clone(self._cell_hi)
+            nbad = self._compact_refs()  # checks the order on the way
+            if nbad:
+                raise RuntimeError(f"irregular_grid: {nbad} references out of order after merge (build bug)")
+        else:
+            if self._pool.shape[0] > self._refs.shape[0]:
+                self._refs = wp.clone(self._refs)  # exact size: the pool's spare room is not kept
+            self._check_ascending("merge")
+        self._stamp = self._rejpass = self._nbr = self._mb = self._mdb = self._pool = None
 
     def _compact_refs(self):
         """Merge passes append unions to a growing pool; one pass lays the refs out in cell order."""
@@ -429,52 +458,65 @@ class IrregularGridAccel(Accel):
         self._launch(K.k_cell_counts, n, [self._cell_lo, self._cell_hi, counts])
         first, total = _scan(counts, n)
         refs = wp.empty(max(total, 1), dtype=int, device=dev)
-        self._launch(K.k_compact_refs, n, [self._cell_lo, self._cell_hi, self._refs, first, refs])
+        bad = wp.zeros(1, dtype=int, device=dev)
+        self._launch(K.k_compact_refs, n, [self._cell_lo, self._cell_hi, self._refs, first, refs, bad])
         self._refs, self._num_refs = refs, total
+        return int(bad.numpy()[0])
 
     def _merge_pass(self, axis, sched):
         dev = self.device
         n = self._num_cells
+        mb = self._mb
         self._pass_id += 1
         pid = self._pass_id
-        nxt = wp.empty(n, dtype=int, device=dev)
-        prv = wp.full(n, -1, dtype=int, device=dev)
-        ucount = wp.empty(n, dtype=int, device=dev)
+        nxt, prv, ucount = mb["nxt"], mb["prv"], mb["ucount"]
+        partner, absorbed, new_id = mb["partner"], mb["absorbed"], mb["new_id"]
+        keep, newcount = mb["keep"], mb["newcount"]
         if not self.param("merge_memo"):
             self._rejpass.fill_(wp.vec3i(-1, -1, -1))
         self._launch(K.k_merge_propose, n, [self.info, self._map, self._cell_lo, self._cell_hi, self._refs, axis, sched,
                                             pid, self._stamp, self._rejpass, self._nbr, nxt, prv, ucount])
-        partner = wp.full(n, -1, dtype=int, device=dev)
-        absorbed = wp.zeros(n, dtype=int, device=dev)
         self._launch(K.k_merge_match, n, [nxt, prv, partner, absorbed])
-        keep = wp.zeros(n + 1, dtype=int, device=dev)
-        newcount = wp.zeros(n + 1, dtype=int, device=dev)
-        self._launch(K.k_merge_sizes, n, [self._cell_lo, self._cell_hi, partner, absorbed, ucount, keep, newcount])
-        new_index, ncells = _scan(keep, n)
+        self._launch(K.k_merge_sizes, n, [self._cell_lo, self._cell_hi, partner, absorbed, ucount, keep, newcount, n])
+        new_index = mb["new_index"][: n + 1]
+        wp.utils.array_scan(keep[: n + 1], new_index, inclusive=False)
+        ncells = int(new_index[n : n + 1].numpy()[0])
         if ncells == n:
-            return
-        ref_off, nunion = _scan(newcount, n)
-        out_lo = wp.empty(ncells, dtype=wp.vec4i, device=dev)
-        out_hi = wp.empty(ncells, dtype=wp.vec4i, device=dev)
+            return  # nothing merged: partner / absorbed are still all clear
+        ref_off = mb["ref_off"][: n + 1]
+        wp.utils.array_scan(newcount[: n + 1], ref_off, inclusive=False)
+        nunion = int(ref_off[n : n + 1].numpy()[0])
         base = self._pool_size
         self._mem_check("merge reference pool", (base + nunion) * 4 * 2)
-        out_refs = wp.empty(max(base + nunion, 1), dtype=int, device=dev)
-        if base > 0:
-            wp.copy(out_refs, self._refs, count=base)
-        new_id = wp.empty(n, dtype=int, device=dev)
-        out_stamp = wp.empty(ncells, dtype=int, device=dev)
-        out_rejpass = wp.empty(ncells, dtype=wp.vec3i, device=dev)
-        out_nbr = wp.empty(ncells, dtype=wp.vec3i, device=dev)
-        self._launch(K.k_merge_emit, n, [self._cell_lo, self._cell_hi, self._refs, partner, absorbed, new_index, base,
+        need = max(base + nunion, 1)
+        if self._pool.shape[0] < need:
+            # geometric growth: the unions of later passes are appended without copying the pool
+            pool = wp.empty(max(need, 2 * base, 1024), dtype=int, device=dev)
+            if base > 0:
+                wp.copy(pool, self._refs, count=base)
+            self._pool = pool
+        pool = self._pool
+        db = self._mdb
+        cur_lo, nxt_lo = db["lo"]
+        cur_hi, nxt_hi = db["hi"]
+        out_lo, out_hi = nxt_lo[:ncells], nxt_hi[:ncells]
+        out_stamp = db["stamp"][1][:ncells]
+        out_rejpass = db["rejpass"][1][:ncells]
+        out_nbr = db["nbr"][1][:ncells]
+        # the pool is read (ranges below base) and appended to (from base) by the same launch
+        self._launch(K.k_merge_emit, n, [self._cell_lo, self._cell_hi, pool, partner, absorbed, new_index, base,
                                          ref_off,
-                                         out_lo, out_hi, out_refs, new_id, pid, self._stamp, self._rejpass, self._nbr,
+                                         out_lo, out_hi, pool, new_id, pid, self._stamp, self._rejpass, self._nbr,
                                          out_stamp, out_rejpass, out_nbr])
         self._launch(K.k_remap_nbr, ncells, [out_nbr, new_id])
+        for k in ("lo", "hi", "stamp", "rejpass", "nbr"):
+            db[k] = (db[k][1], db[k][0])
         self._stamp, self._rejpass, self._nbr = out_stamp, out_rejpass, out_nbr
         self._launch(K.k_map_remap, self._map.shape[0], [self._map, new_id])
-        self._cell_lo, self._cell_hi, self._refs = out_lo, out_hi, out_refs
+        self._cell_lo, self._cell_hi = out_lo, out_hi
         self._num_cells = ncells
         self._pool_size = base + nunion
+        self._refs = pool[: self._pool_size]
         self._merged_any = True
 
     # ---- flattening
@@ -482,7 +524,7 @@ class IrregularGridAccel(Accel):
         dev = self.device
         old = self._map
         words = old.shape[0]
-        depth = wp.zeros(words, dtype=int, device=dev)
+        depth = wp.empty(words, dtype=int, device=dev)  # k_collapse writes every word (levels tile the map)
         for offset, count in reversed(self._level_words):
             self._launch(K.k_collapse, count, [old, depth, offset])
         node_off = wp.full(words, -1, dtype=int, device=dev)
@@ -506,7 +548,7 @@ class IrregularGridAccel(Accel):
         self._launch(K.k_flat_top, self._ntop, [old, depth, node_off, span, new])
         for offset, count, scanned, total in per_level:
             if total > 0:
-                self._launch(K.k_flat_fill, total, [old, depth, node_off, offset, count, scanned, span, new])
+                self._launch(K.k_flat_fill, count, [old, depth, node_off, offset, span, new])
         self._map = new
 
     # ---- expansion
@@ -517,19 +559,22 @@ class IrregularGridAccel(Accel):
         dev = self.device
         n = self._num_cells
         subset_only = 1 if self.param("expansion_subset_only") else 0
+        face_memo = 1 if subset_only and self.param("expansion_memo") else 0
         tri_lo = wp.empty(self.scene.num_triangles, dtype=wp.vec3, device=dev)
         tri_hi = wp.empty(self.scene.num_triangles, dtype=wp.vec3, device=dev)
         if not subset_only:
             self._launch(K.k_tri_boxes, self.scene.num_triangles, [self._verts, tri_lo, tri_hi])
         retry = wp.full(n, 7, dtype=int, device=dev)
-        lo_b = wp.empty(n, dtype=wp.vec4i, device=dev)
-        hi_b = wp.empty(n, dtype=wp.vec4i, device=dev)
+        box = wp.empty(2 * n, dtype=wp.vec4i, device=dev)  # (lo, hi) pairs, double buffered
+        box_b = wp.empty(2 * n, dtype=wp.vec4i, device=dev)
+        self._launch(K.k_pack_boxes, n, [self._cell_lo, self._cell_hi, box])
         for p in range(passes):
             for axis in range(3):
-                self._launch(K.k_expand_axis, n, [self.info, self._map, self._cell_lo, self._cell_hi, self._refs,
-                                                  tri_lo, tri_hi, axis, subset_only, retry, lo_b, hi_b])
-                self._cell_lo, lo_b = lo_b, self._cell_lo
-                self._cell_hi, hi_b = hi_b, self._cell_hi
+                self._launch(K.k_expand_axis, n, [self.info, self._map, box, self._refs, tri_lo, tri_hi, axis,
+                                                  subset_only, face_memo, retry, box_b])
+                box, box_b = box_b, box
+            if self.param("keep_stages") or p == passes - 1:
+                self._launch(K.k_unpack_boxes, n, [box, self._cell_lo, self._cell_hi])
             self._snapshot(f"expand_{p}")
 
     # ---- test helpers

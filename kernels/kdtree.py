@@ -8,7 +8,8 @@ are two views of the same memory):
   word1  inner: index of the child below the plane; the child above is the next node
          leaf:  offset of the leaf's first primitive in ``prims``
 The build quantises each split (low bits replaced by the axis) before it classifies triangles, so
-the tree is exact for the plane it stores.
+the tree is exact for the plane it stores. ``prims`` index the triangles in Morton order;
+``tri_ids`` maps a hit back to the scene's triangle index.
 """
 
 import warp as wp
@@ -30,6 +31,7 @@ from .geometry import (
 # builder caps the depth at this size.
 STACK_SIZE = wp.constant(48)
 LEAF_FLAG = wp.constant(3)
+EMPTY_LEAF = wp.constant(3)  # word0 of a leaf with no primitives
 # Nodes with at most this many references evaluate every bound event exactly (O(n^2), small n);
 # larger nodes use binned events.
 SMALL_NODE = wp.constant(12)
@@ -81,7 +83,8 @@ class KdTree:
     tris: Triangles
     words: wp.array(dtype=int)  # 2 words per node
     splits: wp.array(dtype=float)  # float view of ``words`` (word0 of inner nodes)
-    prims: wp.array(dtype=int)  # leaf primitive lists
+    prims: wp.array(dtype=int)  # leaf primitive lists (indices into tris, Morton order)
+    tri_ids: wp.array(dtype=int)  # Morton-order index -> scene triangle index
     lo: wp.vec3  # root box
     hi: wp.vec3
     traversal: int  # 0 = near/far stack, 1 = kd-restart with push-down
@@ -98,6 +101,44 @@ def scene_bounds(verts: wp.array(dtype=wp.vec3), lo: wp.array(dtype=wp.vec3), hi
     i = wp.tid()
     wp.atomic_min(lo, 0, verts[i])
     wp.atomic_max(hi, 0, verts[i])
+
+
+@wp.func
+def spread_bits(x: int) -> int:
+    # 10 bits -> every third bit of 30
+    x = x & 0x3FF
+    x = (x | (x << 16)) & 0x30000FF
+    x = (x | (x << 8)) & 0x300F00F
+    x = (x | (x << 4)) & 0x30C30C3
+    x = (x | (x << 2)) & 0x9249249
+    return x
+
+
+@wp.kernel
+def morton_codes(verts: wp.array(dtype=wp.vec3), lo: wp.array(dtype=wp.vec3), hi: wp.array(dtype=wp.vec3),
+                 codes: wp.array(dtype=int), ids: wp.array(dtype=int)):
+    """30-bit Morton code of each centroid: triangles near in space end up near in memory."""
+    i = wp.tid()
+    c = (verts[3 * i] + verts[3 * i + 1] + verts[3 * i + 2]) / 3.0
+    b = lo[0]
+    e = hi[0] - b
+    q = wp.vec3i(0, 0, 0)
+    for k in range(3):
+        if e[k] > 0.0:
+            f = wp.clamp((c[k] - b[k]) / e[k] * 1024.0, 0.0, 1023.0)  # clamp in float (NaN-safe below)
+            if f == f:
+                q[k] = int(f)
+    codes[i] = spread_bits(q[0]) | (spread_bits(q[1]) << 1) | (spread_bits(q[2]) << 2)
+    ids[i] = i
+
+
+@wp.kernel
+def gather_tris(verts: wp.array(dtype=wp.vec3), ids: wp.array(dtype=int), out: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    j = ids[i]
+    out[3 * i] = verts[3 * j]
+    out[3 * i + 1] = verts[3 * j + 1]
+    out[3 * i + 2] = verts[3 * j + 2]
 
 
 @wp.kernel
@@ -253,12 +294,16 @@ def event_margin(ext: float, lo: float, hi: float) -> float:
 
 
 @wp.func
-def sah_cost(ext: wp.vec3, k: int, left: float, inv_area: float, nl: int, nr: int, c_isect: float, empty_bonus: float):
+def sah_cost(ext: wp.vec3, k: int, left: float, inv_area: float, nl: int, nr: int, c_isect: float, empty_bonus: float,
+             c_leaf: float):
+    """1 (this inner node) + each child's hit probability x (leaf visit + its triangle tests)."""
     el = ext
     el[k] = left
     er = ext
     er[k] = ext[k] - left
-    cost = 1.0 + c_isect * (box_area(el) * float(nl) + box_area(er) * float(nr)) * inv_area
+    pl = box_area(el) * inv_area
+    pr = box_area(er) * inv_area
+    cost = 1.0 + pl * (c_leaf + c_isect * float(nl)) + pr * (c_leaf + c_isect * float(nr))
     if nl == 0 or nr == 0:
         cost = cost * (1.0 - empty_bonus)
     return cost
@@ -281,6 +326,7 @@ def choose_split(
     max_depth: int,
     force_leaf: int,
     c_isect: float,
+    c_leaf: float,
     empty_bonus: float,
     empty_cut: float,
     min_volume: float,
@@ -289,7 +335,8 @@ def choose_split(
     axis_out: wp.array(dtype=int),
     words_f: wp.array(dtype=float),
 ):
-    """Leaf or split: empty-space cut first, else the best SAH candidate if it beats the leaf cost.
+    """Leaf or split: empty-space cut first, else the best SAH candidate; either only if it beats the
+    leaf cost (the cut-off too: no thin empty slabs split off around a few triangles).
     No child is thinner than min_width: a slab that a ray crosses in less than a rounding step of t
     would be skipped by kd-restart (the plane's t equals t_near)."""
     i = wp.tid()
@@ -325,15 +372,22 @@ def choose_split(
                 best_frac = fr
                 best_axis = k
                 best_split = s
-    if best_axis >= 0:
-        axis_out[i] = best_axis
-        words_f[2 * i] = best_split
-        return
     area = box_area(ext)
     if not (area > 0.0):
         return
     inv_area = 1.0 / area
-    best_cost = c_isect * float(c)  # leaf cost
+    best_cost = c_leaf + c_isect * float(c)  # leaf cost
+    if best_axis >= 0:
+        # the cut-off must still beat the leaf (no thin empty slabs around a few triangles)
+        nl_cut = c
+        if best_split < tl[best_axis]:
+            nl_cut = 0  # the empty slab is below the plane
+        cut = sah_cost(ext, best_axis, best_split - lo[best_axis], inv_area, nl_cut, c - nl_cut, c_isect, 0.0, c_leaf)
+        if cut < best_cost:
+            axis_out[i] = best_axis
+            words_f[2 * i] = best_split
+            return
+        best_axis = -1
     if c > SMALL_NODE:
         base = bin_slot[i] * 6 * nb
         for k in range(3):
@@ -344,7 +398,7 @@ def choose_split(
                     nl += bins[base + (k * nb + j - 1) * 2]
                     below_max += bins[base + (k * nb + j - 1) * 2 + 1]
                     left = ext[k] * float(j) / float(nb)
-                    cost = sah_cost(ext, k, left, inv_area, nl, c - below_max, c_isect, empty_bonus)
+                    cost = sah_cost(ext, k, left, inv_area, nl, c - below_max, c_isect, empty_bonus, c_leaf)
                     if cost < best_cost and left > min_width and ext[k] - left > min_width:
                         best_cost = cost
                         best_axis = k
@@ -367,7 +421,7 @@ def choose_split(
                                 nl += 1
                             if ref_hi[q][k] >= s:
                                 nr += 1
-                        cost = sah_cost(ext, k, s - lo[k], inv_area, nl, nr, c_isect, empty_bonus)
+                        cost = sah_cost(ext, k, s - lo[k], inv_area, nl, nr, c_isect, empty_bonus, c_leaf)
                         if cost < best_cost:
                             best_cost = cost
                             best_axis = k
@@ -587,6 +641,30 @@ def permute_nodes(words: wp.array(dtype=int), pos: wp.array(dtype=int), pair: wp
         out[2 * p + 1] = pair[n]
 
 
+@wp.kernel
+def leaf_sizes(words: wp.array(dtype=int), size: wp.array(dtype=int)):
+    n = wp.tid()
+    w0 = words[2 * n]
+    size[n] = 0
+    if node_is_leaf(w0):
+        size[n] = leaf_count(w0)
+
+
+@wp.kernel
+def reorder_prims(words: wp.array(dtype=int), off: wp.array(dtype=int), prims: wp.array(dtype=int),
+                  out_prims: wp.array(dtype=int)):
+    """Leaf lists in node (depth-first) order: neighbouring leaves read neighbouring lists."""
+    n = wp.tid()
+    w0 = words[2 * n]
+    if not node_is_leaf(w0):
+        return
+    src = leaf_offset(words[2 * n + 1])
+    dst = off[n]
+    for q in range(leaf_count(w0)):
+        out_prims[dst + q] = prims[src + q]
+    words[2 * n + 1] = dst
+
+
 # ---------------------------------------------------------------- traversal
 @wp.func
 def test_leaf(h: KdTree, ray: Ray, w0: int, w1: int, tmin: float, best: Hit, any_hit: int) -> Hit:
@@ -611,7 +689,9 @@ def below_first(ray: Ray, axis: int, split: float) -> bool:
 @wp.func
 def kdtree_stack(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
     """Near/far traversal with a fixed stack (pbrt). A hit found in a leaf ends the search once it
-    lies inside that leaf's interval (t <= t_far); a hit beyond is kept but the search goes on."""
+    lies inside that leaf's interval (t <= t_far); a hit beyond is kept but the search goes on.
+    Arrays and the ray's origin / reciprocal are hoisted out of the loop (one copy per ray). An empty
+    leaf on either side of a crossed plane is skipped instead of visited (or pushed and popped)."""
     best = empty_hit()
     if not ray_valid(ray):
         return best
@@ -621,6 +701,11 @@ def kdtree_stack(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) ->
     if not (tn <= tf):
         return best
     best.t = tmax
+    words = h.words
+    splits = h.splits
+    prims = h.prims
+    o = ray.o
+    inv = ray.inv_d
     st_node = wp.empty(shape=STACK_SIZE, dtype=int)
     st_tn = wp.empty(shape=STACK_SIZE, dtype=float)
     st_tf = wp.empty(shape=STACK_SIZE, dtype=float)
@@ -631,30 +716,43 @@ def kdtree_stack(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) ->
     while steps < MAX_STEPS:
         steps += 1
         cost += 1
-        w0 = h.words[2 * node]
-        w1 = h.words[2 * node + 1]
+        w0 = words[2 * node]
         if not node_is_leaf(w0):
             a = node_axis(w0)
-            s = h.splits[2 * node]
-            ts = (s - ray.o[a]) * ray.inv_d[a]
-            first = node_below_child(w1)
+            s = splits[2 * node]
+            oa = o[a]
+            ia = inv[a]
+            ts = (s - oa) * ia
+            # below_first, inlined: on the plane, the sign of inv_d decides
+            first = node_below_child(words[2 * node + 1])
             second = first + 1
-            if not below_first(ray, a, s):
-                first = second
-                second = first - 1
+            if not (oa < s or (oa == s and ia < 0.0)):
+                second = first
+                first = first + 1
             if ts > tf or ts <= 0.0:
                 node = first
             elif ts < tn:
                 node = second
-            else:
+            elif words[2 * first] == EMPTY_LEAF:
+                node = second  # visiting the empty near leaf and popping would give the same
+                tn = ts
+            elif words[2 * second] != EMPTY_LEAF:
                 st_node[sp] = second
                 st_tn[sp] = ts
                 st_tf[sp] = tf
                 sp += 1
                 node = first
                 tf = ts
+            else:
+                node = first  # an empty far leaf is never pushed
+                tf = ts
             continue
-        best = test_leaf(h, ray, w0, w1, tmin, best, any_hit)
+        n = leaf_count(w0)
+        off = leaf_offset(words[2 * node + 1])
+        for q in range(n):
+            best = test_prim(h.tris, ray, prims[off + q], tmin, best)
+            if any_hit != 0 and best.prim >= 0:
+                break
         if best.prim >= 0 and (any_hit != 0 or best.t <= tf):
             break
         # pop the next interval; entries are ordered, so one beyond the hit ends the search
@@ -669,6 +767,8 @@ def kdtree_stack(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) ->
     best.cost = best.cost + cost
     if best.prim < 0:
         best.t = INF
+    else:
+        best.prim = h.tri_ids[best.prim]
     return best
 
 
@@ -735,6 +835,8 @@ def kdtree_restart(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) 
     best.cost = best.cost + cost
     if best.prim < 0:
         best.t = INF
+    else:
+        best.prim = h.tri_ids[best.prim]
     return best
 
 

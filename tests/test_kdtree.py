@@ -146,8 +146,37 @@ def test_parameters_are_checked(soup):
         wa.build(soup, "kdtree", max_memory_bytes=10_000)
     with pytest.raises(ValueError):
         wa.build(soup, "kdtree", cost_ratio=-1.0)
+    with pytest.raises(ValueError):
+        wa.build(soup, "kdtree", leaf_cost=-0.5)
     with pytest.raises(TypeError):
         wa.build(soup, "kdtree", no_such_param=1)
+
+
+def test_morton_order_and_leaf_lists(soup):
+    accel = build_cached(soup, "kdtree")
+    ids = accel.arrays["tri_ids"].numpy()
+    assert np.array_equal(np.sort(ids), np.arange(soup.num_triangles))  # a permutation
+    tv = accel.arrays["triangles"].numpy().reshape(-1, 3, 3)
+    assert np.array_equal(tv, soup.tri_vertices[ids])  # stored in that order
+    # leaf lists laid out in node order, back to back
+    w = accel.arrays["nodes"].numpy().reshape(-1, 2)
+    leaf = (w[:, 0] & 3) == 3
+    counts = w[leaf, 0] >> 2
+    assert np.array_equal(w[leaf, 1], np.concatenate([[0], np.cumsum(counts)[:-1]]))
+    assert counts.sum() == accel.arrays["prims"].shape[0] == accel.stats["references"]
+
+
+@pytest.mark.parametrize("params", [
+    {"cost_ratio": 80.0, "clip": False},  # the lecture's ratio
+    {"leaf_cost": 3.0, "empty_cut": 1.0},
+    {"cost_ratio": 0.2, "empty_bonus": 0.0, "bins": 4},
+])
+def test_other_cost_models_agree_with_brute_force(soup, params):
+    rng = np.random.default_rng(RNG_SEED + 7)
+    o = box_points(soup, rng, 1500, grow=0.3)
+    d = random_dirs(rng, 1500)
+    for any_hit in (False, True):
+        check(soup, o, d, "stack", any_hit=any_hit, **params)
 
 
 def test_reference_blow_up_is_bounded(soup):

@@ -25,11 +25,13 @@ def _scalar(a, i):
 
 @register("kdtree")
 class KdTreeAccel(Accel):
-    """SAH kd-tree (lecture cost model). Per level, in kernels: reference bounds -> binned (or, in
-    small nodes, exact) bound events -> split choice (empty-space cut-off first, SAH with an
-    empty bonus, leaf when the SAH does not pay, at max_depth or small volume) -> side flags
-    (straddlers tested against each child box) -> scans -> emit children and leaves. Then one
-    contiguous node array in depth-first order of sibling pairs. In-kernel queries:
+    """SAH kd-tree (lecture cost model). Triangles are first stored in Morton order of their
+    centroids (``tri_ids`` maps back to scene indices). Per level, in kernels: reference bounds
+    (clipped to the node box by default) -> binned (or, in small nodes, exact) bound events -> split
+    choice (empty-space cut-off first, SAH with an empty bonus; either only when it beats the leaf
+    cost; leaf at max_depth or small volume) -> side flags (straddlers tested against each child box)
+    -> scans -> emit children and leaves. Then one contiguous node array in depth-first order of
+    sibling pairs, leaf lists in the same order. In-kernel queries:
     ``kdtree_closest_hit(accel.handle, o, d, tmin, tmax)`` and ``kdtree_any_hit``."""
 
     handle_type = K.KdTree
@@ -39,14 +41,22 @@ class KdTreeAccel(Accel):
     @classmethod
     def defaults(cls):
         return {
-            "cost_ratio": 80.0,  # intersection : traversal cost
+            # intersection : traversal cost, the lecture's 80:1. With clipping and the 8 + log2 N depth
+            # limit, 2 and 80 measured within noise (bunny 0.72x/0.79x, sponza 2.17x/2.13x, teapot
+            # 0.88x/0.88x warp_mesh, one thread); without them 80 built 7-8x duplication
+            "cost_ratio": 80.0,
+            "leaf_cost": 0.0,  # cost of visiting a leaf (in traversal steps), charged to each child
             "empty_bonus": 0.2,  # SAH discount for a candidate with an empty side
             "empty_cut": 0.1,  # split off an empty slab of at least this fraction of the extent first
             "min_volume": 1e-9,  # small-volume stop, fraction of the root volume
-            "max_depth": None,  # default round(8 + 1.3 log2 N), at most the traversal stack
+            # default round(8 + log2 N), at most the traversal stack: deeper trees (1.3 log2 N) traced no
+            # faster on the shared scenes but took up to 2x the build time and memory
+            "max_depth": None,
             "max_ref_factor": 8.0,  # references (leaf entries) at most this many per triangle
             "bins": 32,
-            "clip": False,  # bound events of triangles clipped to the node box ("perfect splits"), else bboxes
+            # bound events of triangles clipped to the node box ("perfect splits"), else bboxes; tighter
+            # straddler bounds: fewer references and faster traces (bunny 0.70x -> 0.75x of warp_mesh)
+            "clip": True,
             "traversal": "stack",  # "stack" (near/far) or "restart" (stackless kd-restart)
             "max_memory_bytes": 2**32,
         }
@@ -54,12 +64,14 @@ class KdTreeAccel(Accel):
     def _check_params(self):
         super()._check_params()
         p = self.param
-        for name in ("cost_ratio", "empty_bonus", "empty_cut", "min_volume", "max_ref_factor"):
+        for name in ("cost_ratio", "leaf_cost", "empty_bonus", "empty_cut", "min_volume", "max_ref_factor"):
             v = p(name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise TypeError(f"kdtree: {name} must be a finite number, got {v!r}")
         if p("cost_ratio") <= 0:
             raise ValueError("kdtree: cost_ratio must be > 0")
+        if p("leaf_cost") < 0:
+            raise ValueError("kdtree: leaf_cost must be >= 0")
         if not 0.0 <= p("empty_bonus") < 1.0:
             raise ValueError("kdtree: empty_bonus must be in [0, 1)")
         if not 0.0 < p("empty_cut") <= 1.0:
@@ -95,20 +107,33 @@ class KdTreeAccel(Accel):
     def max_depth(self):
         d = self.param("max_depth")
         if d is None:
-            d = int(round(8 + 1.3 * math.log2(max(1, self.scene.num_triangles))))
+            d = int(round(8 + math.log2(max(1, self.scene.num_triangles))))
         return min(d, K.STACK_SIZE)
+
+    def _triangles(self, verts):
+        """Triangles struct over ``verts`` (Morton order) in the layout ``triangle_test`` asks for."""
+        from .kernels.brute_force import precompute_fast
+
+        tris = K.Triangles()
+        if self.triangle_test == "fast":
+            data = wp.empty_like(verts)
+            wp.launch(precompute_fast, self.scene.num_triangles, [verts, data], device=self.device)
+            tris.data, tris.fast = data, 1
+        else:
+            tris.data, tris.fast = verts, 0
+        self.arrays["triangles"] = tris.data
+        return tris
 
     def _build(self):
         dev = self.device
         n = self.scene.num_triangles
         verts = self.scene.tri_verts_array(dev)
-        tris = self.triangles()
         p = self.param
         nb = p("bins")
         max_depth = self.max_depth()
         max_refs = int(p("max_ref_factor") * n)
         mem_limit = p("max_memory_bytes")
-        times = {k: 0.0 for k in ("bounds", "bins", "split", "classify", "scan", "emit", "assemble")}
+        times = {k: 0.0 for k in ("bounds", "morton", "bins", "split", "classify", "scan", "emit", "assemble")}
 
         def timed(name, fn):
             t0 = time.perf_counter()
@@ -127,6 +152,24 @@ class KdTreeAccel(Accel):
             wp.launch(K.init_root, n, [refs, ref_node], device=dev)
 
         timed("bounds", root)
+
+        # triangles stored in Morton order of their centroids: leaves near in space test triangles near
+        # in memory (measured ~8% on the 69K-triangle bunny); tri_ids maps hits back to scene order
+        codes = wp.empty(2 * max(n, 1), dtype=int, device=dev)
+        tri_ids = wp.empty(2 * max(n, 1), dtype=int, device=dev)
+        sorted_verts = wp.empty(3 * n, dtype=wp.vec3, device=dev)
+
+        def morton():
+            wp.launch(K.morton_codes, n, [verts, nd_lo, nd_hi, codes, tri_ids], device=dev)
+            wp.utils.radix_sort_pairs(codes, tri_ids, n)
+            wp.launch(K.gather_tris, n, [verts, tri_ids, sorted_verts], device=dev)
+
+        timed("morton", morton)
+        ids = wp.empty(max(n, 1), dtype=int, device=dev)
+        wp.copy(ids, tri_ids, count=n)
+        tri_ids = ids
+        verts = sorted_verts
+        tris = self._triangles(verts)
         nd_start = wp.zeros(1, dtype=int, device=dev)
         nd_count = wp.full(1, n, dtype=int, device=dev)
         root_lo = nd_lo.numpy()[0]
@@ -173,7 +216,7 @@ class KdTreeAccel(Accel):
                 timed("split", lambda: (
                     wp.launch(K.choose_split, m, [
                         nd_lo, nd_hi, nd_start, nd_count, tight_lo, tight_hi, bin_slot, bins, ref_lo, ref_hi,
-                        nb, depth, max_depth, force, float(p("cost_ratio")), float(p("empty_bonus")),
+                        nb, depth, max_depth, force, float(p("cost_ratio")), float(p("leaf_cost")), float(p("empty_bonus")),
                         float(p("empty_cut")), float(min_volume), float(vol_eps), float(min_width), axis, words_f],
                         device=dev),
                     wp.launch(K.tag_axis, m, [axis, words], device=dev)))
@@ -277,8 +320,18 @@ class KdTreeAccel(Accel):
             wp.launch(K.permute_nodes, node_total, [all_words, pos, pair, out], device=dev)
             return out
 
+        def leaf_order(words, prims):
+            size = wp.empty(node_total, dtype=int, device=dev)
+            off = wp.empty(node_total, dtype=int, device=dev)
+            out = wp.empty_like(prims)
+            wp.launch(K.leaf_sizes, node_total, [words, size], device=dev)
+            wp.utils.array_scan(size, off, inclusive=False)
+            wp.launch(K.reorder_prims, node_total, [words, off, prims, out], device=dev)
+            return out
+
         t0 = time.perf_counter()
         all_words = layout()
+        prims = leaf_order(all_words, prims)
         wp.synchronize_device(dev)
         times["layout"] = time.perf_counter() - t0
 
@@ -287,12 +340,14 @@ class KdTreeAccel(Accel):
         h.words = all_words
         h.splits = all_words.view(float)
         h.prims = prims
+        h.tri_ids = tri_ids
         h.lo = wp.vec3(*root_lo.tolist())
         h.hi = wp.vec3(*root_hi.tolist())
         h.traversal = TRAVERSALS[p("traversal")]
         self.handle = h
         self.arrays["nodes"] = all_words
         self.arrays["prims"] = prims
+        self.arrays["tri_ids"] = tri_ids
 
         w = all_words.numpy().reshape(-1, 2)
         leaf = (w[:, 0] & 3) == 3
@@ -317,7 +372,7 @@ class KdTreeAccel(Accel):
         """List of (lo, hi, prims) for every leaf, walking the tree on the host."""
         w = self.arrays["nodes"].numpy().reshape(-1, 2)
         f = self.arrays["nodes"].numpy().view(np.float32).reshape(-1, 2)
-        prims = self.arrays["prims"].numpy()
+        prims = self.arrays["tri_ids"].numpy()[self.arrays["prims"].numpy()]  # scene triangle indices
         lo0 = np.array(self.handle.lo, dtype=np.float32)
         hi0 = np.array(self.handle.hi, dtype=np.float32)
         out, todo = [], [(0, lo0, hi0)]

@@ -57,6 +57,9 @@ class Hits:
         return self.prim >= 0
 
 
+INTERLEAVE_BLOCK = wp.constant(64)
+
+
 def make_trace_kernel(handle_type, closest_fn, any_fn):
     """One batch kernel per structure: ray i of the (sub)range calls the structure's query."""
     from .kernels.geometry import Hit  # noqa: F401  (kernel closure needs the type importable)
@@ -71,13 +74,21 @@ def make_trace_kernel(handle_type, closest_fn, any_fn):
         tmins: wp.array(dtype=float),
         tmaxs: wp.array(dtype=float),
         any_hit: int,
+        first: int,
+        stride: int,
         out_t: wp.array(dtype=float),
         out_prim: wp.array(dtype=int),
         out_u: wp.array(dtype=float),
         out_v: wp.array(dtype=float),
         out_cost: wp.array(dtype=int),
     ):
-        i = wp.tid()
+        # blocks of INTERLEAVE_BLOCK rays, block first, first + stride, ...: one launch per host
+        # thread, interleaved so every thread gets a fair share of the expensive rays; whole blocks
+        # so that two threads never write the same cache lines
+        tid = wp.tid()
+        i = ((tid // INTERLEAVE_BLOCK) * stride + first) * INTERLEAVE_BLOCK + tid % INTERLEAVE_BLOCK
+        if i >= origins.shape[0]:
+            return
         if any_hit != 0:
             h = any_fn(handle, origins[i], directions[i], tmins[i], tmaxs[i])
         else:
@@ -265,16 +276,19 @@ class Accel:
         dev = self.device
         flag = 1 if any_hit else 0
 
-        def launch(a, b):
+        n = o.shape[0]
+        block = int(INTERLEAVE_BLOCK)
+        n_blocks = (n + block - 1) // block
+
+        def launch(first, stride, count):
             wp.launch(
                 kernel,
-                b - a,
-                [handle, o[a:b], d[a:b], t0[a:b], t1[a:b], flag,
-                 out["t"][a:b], out["prim"][a:b], out["u"][a:b], out["v"][a:b], out["cost"][a:b]],
+                count * block,
+                [handle, o, d, t0, t1, flag, first, stride, out["t"], out["prim"], out["u"], out["v"], out["cost"]],
                 device=dev,
             )
 
-        parallel.run_chunks(launch, o.shape[0], threads if dev.is_cpu else 1)
+        parallel.run_interleaved(launch, n_blocks, threads if dev.is_cpu else 1)
         wp.synchronize_device(dev)
 
     def __repr__(self):

@@ -1,6 +1,6 @@
 """Splitting a CPU launch over a persistent thread pool. Warp's CPU device runs one launch on one
-host thread and releases the GIL, so launches on disjoint sub-ranges from several threads run in
-parallel. Modules must be loaded before (Accel does it at build time)."""
+host thread and releases the GIL, so launches on disjoint, interleaved parts of a batch from several
+threads run in parallel. Modules must be loaded before (Accel does it at build time)."""
 
 from __future__ import annotations
 
@@ -26,21 +26,22 @@ def _get_pool(n):
         return _pools[n]
 
 
-def run_chunks(fn, n: int, threads=None, min_chunk: int = 256):
-    """Calls fn(a, b) over [0, n) split into contiguous chunks, one per thread."""
+def run_interleaved(fn, n: int, threads=None, min_per_thread: int = 8):
+    """Calls fn(first, stride, count) once per thread; together the calls cover [0, n) exactly once,
+    thread j taking items j, j + stride, ... Interleaving balances uneven per-item cost (the rays of
+    an image region that hits geometry) with a single launch per thread, since every launch costs
+    tens of microseconds of Python-side argument packing under the GIL."""
     if n <= 0:
         return
     if threads is None:
         threads = default_threads()
-    if not isinstance(threads, int) or threads < 1:
+    if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
         raise ValueError(f"threads must be a positive int or None, got {threads!r}")
-    # more chunks than threads balances rays of uneven cost
-    chunks = 1 if threads == 1 else min(threads * 16, max(1, n // min_chunk))
-    if chunks <= 1:
-        fn(0, n)
+    threads = max(1, min(threads, n // min_per_thread))
+    if threads == 1:
+        fn(0, 1, n)
         return
-    bounds = [n * i // chunks for i in range(chunks + 1)]
     pool = _get_pool(threads)
-    futures = [pool.submit(fn, bounds[i], bounds[i + 1]) for i in range(chunks) if bounds[i + 1] > bounds[i]]
+    futures = [pool.submit(fn, j, threads, (n - j + threads - 1) // threads) for j in range(threads)]
     for f in futures:
         f.result()

@@ -49,14 +49,20 @@ def variants_for(kind, with_variants):
     defaults = cls.defaults()
     if "mailbox" in defaults:
         rows.append((f"mailbox={'off' if defaults['mailbox'] else 'on'}", {"mailbox": not defaults["mailbox"]}))
+    if defaults.get("expansion_subset_only") is True:
+        rows.append(("precise expansion", {"expansion_subset_only": False}))
     if kind in ("uniform_grid", "irregular_grid", "bvh") or kind == "brute_force":
         rows.append(("fast tri test", {"triangle_test": "fast"}))
-    for value in TRAVERSAL_VARIANTS.get(kind, ()):
-        if defaults.get("traversal") != value:
-            rows.append((f"traversal={value}", {"traversal": value}))
-    for value in BUILDER_VARIANTS.get(kind, ()):
-        if defaults.get("builder") != value:
-            rows.append((f"builder={value}", {"builder": value}))
+    builders = BUILDER_VARIANTS.get(kind, (None,))
+    for builder in builders:
+        for traversal in TRAVERSAL_VARIANTS.get(kind, (None,)):
+            params = {}
+            if builder is not None and builder != defaults.get("builder"):
+                params["builder"] = builder
+            if traversal is not None and traversal != defaults.get("traversal"):
+                params["traversal"] = traversal
+            if params:
+                rows.append((" ".join(f"{k}={v}" for k, v in params.items()), params))
     return rows
 
 

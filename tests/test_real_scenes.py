@@ -13,7 +13,9 @@ from warp_accel import rays as R
 from conftest import STRUCTURE_KINDS, shared_scene_paths
 
 PATHS = shared_scene_paths()
-KINDS = [k for k in STRUCTURE_KINDS if k != "brute_force"]
+# (kind, parameters): every structure at its defaults, plus the variants the issues name
+CASES = [(k, {}) for k in STRUCTURE_KINDS if k != "brute_force"]
+CASES += [("irregular_grid", {"expansion_subset_only": False}), ("kdtree", {"traversal": "restart"})]
 INTERIORS = ("sponza", "bathroom", "kitchen")
 WIDTH, HEIGHT = 64, 48
 
@@ -40,10 +42,10 @@ def scene_rays(path):
 
 
 @pytest.mark.parametrize("path", PATHS, ids=[os.path.basename(p) for p in PATHS])
-@pytest.mark.parametrize("kind", KINDS)
-def test_agrees_with_warp_mesh(kind, path, record_property):
+@pytest.mark.parametrize("kind,params", CASES, ids=[k + "".join(f"-{v}" for v in p.values()) for k, p in CASES])
+def test_agrees_with_warp_mesh(kind, params, path, record_property):
     scene, sets, ref_hits, oracle = scene_rays(path)
-    accel = wa.build(scene, kind)
+    accel = wa.build(scene, kind, **params)
     for name, (o, d) in sets.items():
         hits = accel.trace(o, d)
         cmp = wa.compare(hits, ref_hits[name], scene, o, d, oracle=oracle)

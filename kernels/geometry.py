@@ -333,6 +333,18 @@ def grid_coord(origin: float, cell_size: float, inv_cell_size: float, n: int, p:
 
 
 @wp.func
+def dda_axis(origin: float, cell_size: float, i: int, o: float, inv: float):
+    """3D-DDA set-up on one axis from cell i: (step, index of the plane the ray leaves the cell
+    through, t of that plane). The side comes from the sign of the reciprocal, so -0.0 steps up."""
+    step = int(1)
+    exit_plane = i + 1
+    if inv < 0.0:
+        step = -1
+        exit_plane = i
+    return step, exit_plane, (grid_plane(origin, cell_size, exit_plane) - o) * inv
+
+
+@wp.func
 def triangle_vertex(verts: wp.array(dtype=wp.vec3), prim: int, k: int) -> wp.vec3:
     """Vertex k of triangle prim in the scene's flat per-triangle layout (3 vec3 per triangle)."""
     return verts[prim * 3 + k]

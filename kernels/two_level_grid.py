@@ -8,8 +8,8 @@ leaf_offsets (L + 1 ints, CSR) give each leaf's range in refs (primitive ids, as
 
 import warp as wp
 
-from .geometry import (Hit, Ray, Triangles, empty_hit, grid_box, grid_coord, grid_plane, intersect_triangle, make_ray,
-                       ray_box, ray_valid, triangle_box_overlap)
+from .geometry import (Hit, Ray, Triangles, dda_axis, empty_hit, grid_box, grid_coord, grid_plane, intersect_triangle,
+                       make_ray, ray_box, ray_valid, triangle_box_overlap)
 
 # bbox -> cell range padding, in cell units: a triangle touching a cell plane goes to both sides,
 # so the rounding of the range never drops a cell that the traversal may put the hit point in
@@ -348,24 +348,9 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
     ix = grid_coord(org[0], cs[0], icx, dx, p[0])
     iy = grid_coord(org[1], cs[1], icy, dy, p[1])
     iz = grid_coord(org[2], cs[2], icz, dz, p[2])
-    sx = int(1)
-    nx = ix + 1  # index of the plane the ray leaves the current cell through
-    if vx < 0.0:
-        sx = -1
-        nx = ix
-    sy = int(1)
-    ny = iy + 1
-    if vy < 0.0:
-        sy = -1
-        ny = iy
-    sz = int(1)
-    nz = iz + 1
-    if vz < 0.0:
-        sz = -1
-        nz = iz
-    tnx = (grid_plane(org[0], cs[0], nx) - ox) * vx
-    tny = (grid_plane(org[1], cs[1], ny) - oy) * vy
-    tnz = (grid_plane(org[2], cs[2], nz) - oz) * vz
+    sx, nx, tnx = dda_axis(org[0], cs[0], ix, ox, vx)
+    sy, ny, tny = dda_axis(org[1], cs[1], iy, oy, vy)
+    sz, nz, tnz = dda_axis(org[2], cs[2], iz, oz, vz)
     c = (iz * dy + iy) * dx + ix
 
     best_t = tmax  # search bound; a hit shortens it

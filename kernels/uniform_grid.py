@@ -15,8 +15,8 @@ the walk stops in the first cell whose exit t is >= the best t.
 
 import warp as wp
 
-from .geometry import (Hit, Ray, Triangles, empty_hit, grid_box, grid_coord, grid_plane, intersect_triangle, make_ray,
-                       ray_box, ray_valid, triangle_box_overlap)
+from .geometry import (Hit, Ray, Triangles, dda_axis, empty_hit, grid_box, grid_coord, grid_plane, intersect_triangle,
+                       make_ray, ray_box, ray_valid, triangle_box_overlap)
 
 # direct-mapped mailbox: slot = prim & (MAILBOX_SIZE - 1); a power of two
 MAILBOX_SIZE = 8
@@ -165,24 +165,9 @@ def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_h
     iy = grid_coord(lo[1], cs[1], g.inv_cell_size[1], ry, p[1])
     iz = grid_coord(lo[2], cs[2], g.inv_cell_size[2], rz, p[2])
     # step signs from inv_d (|d| < TINY_DIR, including -0.0, has inv_d = +BIG_INV: steps up, never reached)
-    sx = int(1)
-    nx = ix + 1  # index of the plane the ray leaves the current cell through
-    if vx < 0.0:
-        sx = -1
-        nx = ix
-    sy = int(1)
-    ny = iy + 1
-    if vy < 0.0:
-        sy = -1
-        ny = iy
-    sz = int(1)
-    nz = iz + 1
-    if vz < 0.0:
-        sz = -1
-        nz = iz
-    tnx = (grid_plane(lo[0], cs[0], nx) - ox) * vx
-    tny = (grid_plane(lo[1], cs[1], ny) - oy) * vy
-    tnz = (grid_plane(lo[2], cs[2], nz) - oz) * vz
+    sx, nx, tnx = dda_axis(lo[0], cs[0], ix, ox, vx)
+    sy, ny, tny = dda_axis(lo[1], cs[1], iy, oy, vy)
+    sz, nz, tnz = dda_axis(lo[2], cs[2], iz, oz, vz)
     strx = sx
     stry = sy * rx
     strz = sz * rx * ry

@@ -12,7 +12,8 @@ implicitly i + 1 and its field holds -count instead."""
 
 import warp as wp
 
-from .geometry import INF, SLAB_PAD, Hit, Ray, Triangles, empty_hit, make_ray, ray_box, ray_valid, test_prim
+from .geometry import (INF, SLAB_PAD, Hit, Ray, Triangles, box_abs_max, empty_hit, make_ray, ray_box, ray_valid,
+                       test_prim, with_box_slack)
 
 # no gradients through a build or a query: skip the backward kernels (compile time)
 wp.set_module_options({"enable_backward": False})
@@ -1080,7 +1081,7 @@ def traverse_ordered(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: 
                 nxt = r
         while nxt < 0 and sp > 0:
             sp -= 1
-            if st_t[sp] <= best.t:
+            if st_t[sp] <= best.t * SLAB_PAD:  # the entry t is rounded: compare as ray_box does
                 nxt = st_i[sp]
         if nxt < 0:
             break
@@ -1128,7 +1129,7 @@ def traverse_heap(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int
         if hsize > 0:
             ht[j] = lt
             hn[j] = ln
-        if t_top > best.t:
+        if t_top > best.t * SLAB_PAD:  # the entry t is rounded: compare as ray_box does
             break
         node = h.nodes[i]
         if node.skip < 0:
@@ -1165,8 +1166,15 @@ def traverse_heap(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int
 
 
 @wp.func
+def bvh_ray(h: BvhHandle, o: wp.vec3, d: wp.vec3) -> Ray:
+    """The query ray, its box slack sized for this scene's coordinates."""
+    root = h.nodes[0]
+    return with_box_slack(make_ray(o, d), box_abs_max(root.lo, root.hi))
+
+
+@wp.func
 def bvh_closest_hit_stackless(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    ray = make_ray(o, d)
+    ray = bvh_ray(h, o, d)
     if not (ray_valid(ray) and tmin <= tmax):
         return empty_hit()
     return traverse_stackless(h, ray, tmin, tmax, 0)
@@ -1174,7 +1182,7 @@ def bvh_closest_hit_stackless(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float,
 
 @wp.func
 def bvh_any_hit_stackless(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    ray = make_ray(o, d)
+    ray = bvh_ray(h, o, d)
     if not (ray_valid(ray) and tmin <= tmax):
         return empty_hit()
     return traverse_stackless(h, ray, tmin, tmax, 1)
@@ -1182,7 +1190,7 @@ def bvh_any_hit_stackless(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tma
 
 @wp.func
 def bvh_closest_hit_ordered(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    ray = make_ray(o, d)
+    ray = bvh_ray(h, o, d)
     if not (ray_valid(ray) and tmin <= tmax):
         return empty_hit()
     return traverse_ordered(h, ray, tmin, tmax, 0)
@@ -1190,7 +1198,7 @@ def bvh_closest_hit_ordered(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, t
 
 @wp.func
 def bvh_any_hit_ordered(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    ray = make_ray(o, d)
+    ray = bvh_ray(h, o, d)
     if not (ray_valid(ray) and tmin <= tmax):
         return empty_hit()
     return traverse_ordered(h, ray, tmin, tmax, 1)
@@ -1198,7 +1206,7 @@ def bvh_any_hit_ordered(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax:
 
 @wp.func
 def bvh_closest_hit_heap(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    ray = make_ray(o, d)
+    ray = bvh_ray(h, o, d)
     if not (ray_valid(ray) and tmin <= tmax):
         return empty_hit()
     return traverse_heap(h, ray, tmin, tmax, 0)
@@ -1206,7 +1214,7 @@ def bvh_closest_hit_heap(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax
 
 @wp.func
 def bvh_any_hit_heap(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    ray = make_ray(o, d)
+    ray = bvh_ray(h, o, d)
     if not (ray_valid(ray) and tmin <= tmax):
         return empty_hit()
     return traverse_heap(h, ray, tmin, tmax, 1)

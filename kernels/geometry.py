@@ -10,6 +10,10 @@ BIG_INV = wp.constant(1.0e30)
 INF = wp.constant(float("inf"))
 # pbrt's 1 + 2*gamma(3): widening of slab t_far so that rounding never drops a box the ray touches.
 SLAB_PAD = wp.constant(1.0 + 2.0 * 3.0 * 5.96e-8 / (1.0 - 3.0 * 5.96e-8))
+# The triangle tests work on v - o rounded to float32 (and the watertight test shears it): they decide
+# inside/outside for a triangle displaced by a few ulps of max(|o|, |v|). A box must be widened by that
+# much so that a structure finds every hit its own triangle test finds: 8 ulps (2^-20) of the magnitude.
+BOX_SLACK_REL = wp.constant(2.0**-20)
 
 
 @wp.struct
@@ -18,7 +22,10 @@ class Ray:
 
     o: wp.vec3
     d: wp.vec3
-    inv_d: wp.vec3  # reciprocal with |d| < TINY_DIR mapped to +BIG_INV
+    inv_d: wp.vec3  # reciprocal with |d| < TINY_DIR mapped to +BIG_INV (grid DDA: finite steps)
+    inv_box: wp.vec3  # reciprocal with |d| < TINY_DIR mapped to +inf (slab test, see ray_box)
+    o_lo: wp.vec3  # origin the slab test measures lower box faces from: o + slack (see ray_box)
+    o_hi: wp.vec3  # ... and upper faces from: o - slack
     kx: int  # watertight test: permuted axes (kz = dominant axis of d)
     ky: int
     kz: int
@@ -30,13 +37,15 @@ class Ray:
 @wp.struct
 class Hit:
     """Result of one query. t = +inf and prim = -1 on a miss; u, v weight vertices 1 and 2;
-    cost counts visited cells/nodes plus triangles tested (for the cost heatmap)."""
+    cost counts visited cells/nodes, tests the triangles tested (the trace kernel reports cost + tests
+    as hits.cost, for the cost heatmap, and tests separately)."""
 
     t: float
     prim: int
     u: float
     v: float
     cost: int
+    tests: int
 
 
 @wp.struct
@@ -57,11 +66,43 @@ def safe_inv(x: float):
 
 
 @wp.func
+def slab_inv(x: float):
+    if wp.abs(x) < TINY_DIR:
+        return INF
+    return 1.0 / x
+
+
+@wp.func
+def direction_scale(d: wp.vec3) -> float:
+    """Power of two s with max |d * s| in [1, 2) (1 for a zero or non-finite d). Scaling d by s, the
+    interval by 1/s and t back by s is exact in every operation of every query (no rounding changes),
+    and it keeps directions like (0, 0, 1e-30) away from the TINY_DIR cut-off."""
+    m = wp.max(wp.max(wp.abs(d[0]), wp.abs(d[1])), wp.abs(d[2]))
+    if not (m > 0.0 and m < INF):
+        return 1.0
+    s = float(1.0)
+    if m >= 1.0 and m < 2.0:  # the common case: unit-length directions
+        return s
+    # coarse steps of 2^16 then single steps: a few dozen iterations at most for float32
+    while m * s >= 131072.0:
+        s = s * (1.0 / 65536.0)
+    while m * s >= 2.0:
+        s = s * 0.5
+    while m * s < 1.0 / 65536.0 and s < 1.0e30:  # s stays finite for subnormal directions
+        s = s * 65536.0
+    while m * s < 1.0 and s < 1.0e30:
+        s = s * 2.0
+    return s
+
+
+@wp.func
 def make_ray(o: wp.vec3, d: wp.vec3) -> Ray:
     r = Ray()
     r.o = o
     r.d = d
     r.inv_d = wp.vec3(safe_inv(d[0]), safe_inv(d[1]), safe_inv(d[2]))
+    r.inv_box = wp.vec3(slab_inv(d[0]), slab_inv(d[1]), slab_inv(d[2]))
+    r = with_box_slack(r, 0.0)
     ax = wp.abs(d[0])
     ay = wp.abs(d[1])
     az = wp.abs(d[2])
@@ -90,6 +131,25 @@ def make_ray(o: wp.vec3, d: wp.vec3) -> Ray:
 
 
 @wp.func
+def with_box_slack(ray: Ray, scene_abs_max: float) -> Ray:
+    """The ray with its slab-test origins moved by the triangle tests' position error for origins of
+    magnitude |o| and geometry of magnitude scene_abs_max (structures pass their root box's)."""
+    r = ray
+    m = wp.max(wp.max(wp.abs(ray.o[0]), wp.abs(ray.o[1])), wp.abs(ray.o[2]))
+    e = (m + scene_abs_max) * BOX_SLACK_REL
+    r.o_lo = ray.o + wp.vec3(e, e, e)
+    r.o_hi = ray.o - wp.vec3(e, e, e)
+    return r
+
+
+@wp.func
+def box_abs_max(lo: wp.vec3, hi: wp.vec3) -> float:
+    a = wp.max(wp.max(wp.abs(lo[0]), wp.abs(lo[1])), wp.abs(lo[2]))
+    b = wp.max(wp.max(wp.abs(hi[0]), wp.abs(hi[1])), wp.abs(hi[2]))
+    return wp.max(a, b)
+
+
+@wp.func
 def ray_valid(ray: Ray) -> bool:
     """False for NaN/inf components or a zero direction: such rays are a defined miss."""
     for k in range(3):
@@ -106,6 +166,7 @@ def empty_hit() -> Hit:
     h.u = 0.0
     h.v = 0.0
     h.cost = 0
+    h.tests = 0
     return h
 
 
@@ -211,10 +272,10 @@ def intersect_triangle(tris: Triangles, ray: Ray, prim: int, tmin: float, tmax: 
 
 @wp.func
 def test_prim(tris: Triangles, ray: Ray, prim: int, tmin: float, best: Hit) -> Hit:
-    """Tests one primitive on [tmin, best.t) and returns the updated best hit (cost += 1)."""
+    """Tests one primitive on [tmin, best.t) and returns the updated best hit (tests += 1)."""
     r = intersect_triangle(tris, ray, prim, tmin, best.t)
     out = best
-    out.cost = best.cost + 1
+    out.tests = best.tests + 1
     if r[0] < best.t:
         out.t = r[0]
         out.u = r[1]
@@ -225,15 +286,21 @@ def test_prim(tris: Triangles, ray: Ray, prim: int, tmin: float, best: Hit) -> H
 
 @wp.func
 def ray_box(ray: Ray, bmin: wp.vec3, bmax: wp.vec3, tmin: float, tmax: float):
-    """Slab test on the reciprocal direction; returns (t0, t1) clipped to [tmin, tmax], empty
-    (t0 > t1) when missed. t_far is widened by SLAB_PAD (pbrt) so touching is never lost.
-    Precondition: ray_valid(ray) (queries check it first). A finite reciprocal then never makes a NaN
-    slab, so there are no per-axis NaN checks; compare-and-swap compiles better than wp.min/max."""
+    """Slab test; returns (t0, t1) clipped to [tmin, tmax * SLAB_PAD], empty (t0 > t1) when missed.
+    Precondition: ray_valid(ray) and 0 <= tmin <= tmax. Conservative in three ways:
+    - the box is widened by the triangle tests' own position error (o_lo / o_hi, see with_box_slack),
+      whichever the sign of the direction (lower faces measured from o + e, upper from o - e);
+    - t_far is widened by SLAB_PAD (pbrt), and so is tmax: the rounded t_near of a flat box can exceed
+      a tmax just above the hit (tmax = nextafter(t_hit));
+    - a zero direction component has inv_box = +inf: inside the (widened) slab the products are
+      -inf / +inf, outside both are +inf of one sign; an origin on a face of a zero-width box gives
+      0 * inf = NaN, which the compares ignore. With a finite 1e30, (bmax - o) * 1e30 = 0 clipped
+      t_far to 0 for origins on the upper face."""
     t0 = tmin
-    t1 = tmax
+    t1 = tmax * SLAB_PAD
     for k in range(3):
-        ta = (bmin[k] - ray.o[k]) * ray.inv_d[k]
-        tb = (bmax[k] - ray.o[k]) * ray.inv_d[k]
+        ta = (bmin[k] - ray.o_lo[k]) * ray.inv_box[k]
+        tb = (bmax[k] - ray.o_hi[k]) * ray.inv_box[k]
         if ta > tb:
             tmp = ta
             ta = tb

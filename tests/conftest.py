@@ -48,3 +48,90 @@ def shared_scene_paths():
 @pytest.fixture(params=DEVICES)
 def device(request):
     return request.param
+
+
+def kind_variants(kinds=None, fast=True):
+    """pytest params (kind, params) for every structure kind and every variant it declares, plus the
+    fast triangle test; ids are kind-variant."""
+    out = []
+    for k in kinds or STRUCTURE_KINDS:
+        cls = wa.accel._REGISTRY[k]
+        for name, params in cls.variants():
+            out.append(pytest.param(k, dict(params), id=f"{k}-{name}"))
+        if fast:
+            out.append(pytest.param(k, {"triangle_test": "fast"}, id=f"{k}-fast"))
+    return out
+
+
+def trace_pair(scene, kind, params, origins, directions, tmin=0.0, tmax=np.inf, any_hit=False):
+    """(hits of kind/params, hits of brute force with the same triangle test) on the same rays."""
+    accel = build_cached(scene, kind, "cpu", **params)
+    ref = build_cached(scene, "brute_force", "cpu", triangle_test=params.get("triangle_test", "watertight"))
+    return (accel.trace(origins, directions, tmin, tmax, any_hit=any_hit),
+            ref.trace(origins, directions, tmin, tmax, any_hit=any_hit))
+
+
+def outside_own_box(scene, o, d, t, prim):
+    """True where the hit point o + t d (float64) lies outside the hit triangle's bounding box widened
+    by the triangle tests' own position error (geometry.BOX_SLACK_REL of the magnitudes): grazing rays
+    whose plane-equation t is ill-conditioned. No box-based structure can be asked to find those."""
+    out = np.zeros(len(t), bool)
+    h = (prim >= 0) & np.isfinite(t)
+    if not h.any():
+        return out
+    tv = scene.tri_vertices[prim[h]].astype(np.float64)
+    p = np.asarray(o, np.float64)[h] + t[h, None].astype(np.float64) * np.asarray(d, np.float64)[h]
+    mag = np.abs(np.asarray(o, np.float64)[h]).max(axis=1) + np.abs(tv).max(axis=(1, 2))
+    slack = 2.0**-20 * mag
+    lo = tv.min(axis=1) - slack[:, None]
+    hi = tv.max(axis=1) + slack[:, None]
+    out[h] = np.any((p < lo) | (p > hi), axis=1)
+    return out
+
+
+def assert_finds_what_its_test_finds(scene, kind, params, origins, directions, tmin=0.0, tmax=np.inf, any_hit=None,
+                                     label=""):
+    """A structure must return exactly what brute force with the same triangle test returns: the same
+    hit/miss per ray and, for closest hits, the same t (same test, same inputs: bit-identical; a
+    different prim only as a tie at that t). Two excuses: rays where the float64 oracle confirms that
+    brute force itself is wrong, and closest hits whose point lies outside the hit triangle's own
+    (slack-widened) box, so that no box can contain it (grazing rays with an ill-conditioned t).
+    Where brute force is not wrong, the structure must not be oracle-confirmed wrong either. Checks closest-hit and any-hit unless any_hit is given; returns the closest Hits."""
+    result = None
+    n = len(origins)
+    for ah in ((False, True) if any_hit is None else (any_hit,)):
+        hits, ref = trace_pair(scene, kind, params, origins, directions, tmin, tmax, ah)
+        differ = hits.hit != ref.hit
+        if not ah:
+            t_differ = hits.hit & ref.hit & (hits.t != ref.t)
+            if params.get("triangle_test") == "fast":
+                # float32 Moller-Trumbore: two triangles through one point report t differing by the
+                # test's own rounding, so a structure may pick the other one; allow that much
+                o64 = np.abs(np.asarray(origins, np.float64)).max(axis=-1)
+                dmax = np.abs(np.asarray(directions, np.float64)).max(axis=-1)
+                with np.errstate(invalid="ignore"):
+                    tol = 2.0**-16 * (o64 / dmax + np.abs(ref.t.astype(np.float64)))
+                    t_differ &= ~(np.abs(hits.t.astype(np.float64) - ref.t) <= tol)
+            differ |= t_differ
+            result = hits
+        idx = np.flatnonzero(differ)
+        if len(idx) == 0:
+            continue
+        sub = lambda h: type(h)(*(getattr(h, f)[idx] for f in ("t", "prim", "u", "v", "cost")))  # noqa: E731
+        t0 = np.broadcast_to(np.asarray(tmin, np.float32), (n,))[idx]
+        t1 = np.broadcast_to(np.asarray(tmax, np.float32), (n,))[idx]
+        o = np.asarray(origins)[idx]
+        d = np.asarray(directions)[idx]
+        cmp = wa.compare(sub(hits), sub(ref), scene, o, d, t0, t1, any_hit=ah, oracle_all=True)
+        ref_wrong = set(cmp.ref_wrong_rays)
+        outside = outside_own_box(scene, o, d, ref.t[idx], ref.prim[idx]) if not ah else np.zeros(len(idx), bool)
+        what = f"{kind} {params} {'any-hit' if ah else 'closest'} {label}"
+        wrong = [j for j in cmp.ours_wrong_rays if j not in ref_wrong]
+        assert not wrong, f"{what}: oracle-confirmed errors on rays {idx[wrong[:8]].tolist()}"
+        unexcused = [j for j in range(len(idx)) if j not in ref_wrong and not outside[j]]
+        if unexcused:
+            i = idx[unexcused[0]]
+            raise AssertionError(f"{what}: {len(unexcused)} rays differ from what the triangle test finds, e.g. "
+                                 f"ray {i}: t={hits.t[i]!r} prim={hits.prim[i]} vs t={ref.t[i]!r} prim={ref.prim[i]}; "
+                                 f"rays {idx[unexcused[:8]].tolist()}")
+    return result

@@ -59,9 +59,13 @@ def test_ray_box_is_conservative():
     tmax = np.where(rng.random(n) < 0.5, np.inf, rng.random(n) * 4).astype(np.float32)
     ours = run_slab(o, d, lo, hi, tmin, tmax)
     t0, t1 = exact_slab(o, d, lo, hi, tmin, tmax)
+    # "clearly misses" is judged on the box widened by the triangle tests' position error, which
+    # ray_box adds on purpose (geometry.BOX_SLACK_REL x max |o|)
+    e = (2.0**-20 * np.abs(o.astype(np.float64)).max(axis=1))[:, None]
+    w0, w1 = exact_slab(o, d, lo - e, hi + e, tmin, tmax)
     slack = 1e-5 * (np.abs(np.nan_to_num(t0, posinf=0, neginf=0)) + np.abs(np.nan_to_num(t1, posinf=0, neginf=0)) + 1)
     exact_hit = t1 - t0 > slack
-    exact_miss = t0 - t1 > slack
+    exact_miss = w0 - w1 > slack
     our_hit = ours[:, 0] <= ours[:, 1]
     assert np.all(our_hit[exact_hit]), np.flatnonzero(exact_hit & ~our_hit)[:10]
     assert not np.any(our_hit[exact_miss]), np.flatnonzero(exact_miss & our_hit)[:10]

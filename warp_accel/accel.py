@@ -41,20 +41,28 @@ def build(scene: Scene, kind: str, device=None, **params) -> "Accel":
 
 @dataclass
 class Hits:
-    """Per-ray results as numpy arrays: t (+inf on a miss), prim (-1 on a miss), u, v, cost."""
+    """Per-ray results as numpy arrays: t (+inf on a miss), prim (-1 on a miss), u, v, cost (node/cell
+    visits + triangle tests), tests (triangle tests; visits = cost - tests)."""
 
     t: np.ndarray
     prim: np.ndarray
     u: np.ndarray
     v: np.ndarray
     cost: np.ndarray
+    tests: np.ndarray = None
+
+    @property
+    def visits(self) -> np.ndarray:
+        """Node or cell visits per ray."""
+        return self.cost - (0 if self.tests is None else self.tests)
 
     def __len__(self):
         return len(self.t)
 
     @property
     def hit(self) -> np.ndarray:
-        return self.prim >= 0
+        """True where the ray hit (a warp_mesh any-hit reports prim = -2: hit, face unknown)."""
+        return self.prim != -1
 
 
 INTERLEAVE_BLOCK = wp.constant(64)
@@ -62,7 +70,7 @@ INTERLEAVE_BLOCK = wp.constant(64)
 
 def make_trace_kernel(handle_type, closest_fn, any_fn):
     """One batch kernel per structure: ray i of the (sub)range calls the structure's query."""
-    from .kernels.geometry import Hit  # noqa: F401  (kernel closure needs the type importable)
+    from .kernels.geometry import Hit, direction_scale  # noqa: F401  (kernel closure needs the type importable)
 
     # fuse_fp off: FMA contraction would round the two edge functions of a shared edge differently,
     # which breaks the watertight test (no speed difference measured on CPU).
@@ -81,6 +89,7 @@ def make_trace_kernel(handle_type, closest_fn, any_fn):
         out_u: wp.array(dtype=float),
         out_v: wp.array(dtype=float),
         out_cost: wp.array(dtype=int),
+        out_tests: wp.array(dtype=int),
     ):
         # blocks of INTERLEAVE_BLOCK rays, block first, first + stride, ...: one launch per host
         # thread, interleaved so every thread gets a fair share of the expensive rays; whole blocks
@@ -89,15 +98,20 @@ def make_trace_kernel(handle_type, closest_fn, any_fn):
         i = ((tid // INTERLEAVE_BLOCK) * stride + first) * INTERLEAVE_BLOCK + tid % INTERLEAVE_BLOCK
         if i >= origins.shape[0]:
             return
+        # exact power-of-two rescale: identical results for ordinary directions, and directions whose
+        # components are all tiny (e.g. (0, 0, 1e-30)) are not mistaken for zero
+        s = direction_scale(directions[i])
+        d = directions[i] * s
         if any_hit != 0:
-            h = any_fn(handle, origins[i], directions[i], tmins[i], tmaxs[i])
+            h = any_fn(handle, origins[i], d, tmins[i] / s, tmaxs[i] / s)
         else:
-            h = closest_fn(handle, origins[i], directions[i], tmins[i], tmaxs[i])
-        out_t[i] = h.t
+            h = closest_fn(handle, origins[i], d, tmins[i] / s, tmaxs[i] / s)
+        out_t[i] = h.t * s
         out_prim[i] = h.prim
         out_u[i] = h.u
         out_v[i] = h.v
-        out_cost[i] = h.cost
+        out_cost[i] = h.cost + h.tests
+        out_tests[i] = h.tests
 
     return trace_kernel
 
@@ -193,6 +207,18 @@ class Accel:
     def defaults(cls) -> dict:
         return {}
 
+    @classmethod
+    def variants(cls) -> list:
+        """Parameter sets the hard-case suite runs for this kind (named), the default first. Every
+        traversal/builder/option that changes which code runs must appear here."""
+        return [("default", {})]
+
+    def planes(self) -> list:
+        """The structure's real planes per axis [x, y, z] (float32 arrays, as the traversal uses them:
+        grid cell planes after padding, kd split planes as stored, BVH node box faces). The hard-case
+        suite puts origins exactly on them and rays exactly within them."""
+        return [np.empty(0, np.float32)] * 3
+
     def param(self, name):
         return self.params.get(name, self.defaults()[name])
 
@@ -264,19 +290,23 @@ class Accel:
             u=wp.empty(n, dtype=float, device=dev),
             v=wp.empty(n, dtype=float, device=dev),
             cost=wp.empty(n, dtype=int, device=dev),
+            tests=wp.empty(n, dtype=int, device=dev),
         )
         self.trace_device(buf["o"], buf["d"], buf["t0"], buf["t1"], any_hit, out, threads)
         return Hits(**{k: a.numpy() for k, a in out.items()})
 
     def trace_device(self, o, d, t0, t1, any_hit, out, threads=None):
-        """Traces rays already on the device into ``out`` (dict of t, prim, u, v, cost arrays).
-        No validation or copies: this is what the benchmark times."""
+        """Traces rays already on the device into ``out`` (dict of t, prim, u, v, cost and optionally
+        tests arrays; a missing tests array is allocated). No validation or copies: this is what the
+        benchmark times."""
         kernel = self._trace_kernel()
         handle = self.handle
         dev = self.device
         flag = 1 if any_hit else 0
 
         n = o.shape[0]
+        if "tests" not in out:
+            out["tests"] = wp.empty(n, dtype=int, device=dev)
         block = int(INTERLEAVE_BLOCK)
         n_blocks = (n + block - 1) // block
 
@@ -284,7 +314,8 @@ class Accel:
             wp.launch(
                 kernel,
                 count * block,
-                [handle, o, d, t0, t1, flag, first, stride, out["t"], out["prim"], out["u"], out["v"], out["cost"]],
+                [handle, o, d, t0, t1, flag, first, stride, out["t"], out["prim"], out["u"], out["v"], out["cost"],
+                 out["tests"]],
                 device=dev,
             )
 

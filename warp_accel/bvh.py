@@ -93,6 +93,20 @@ class BvhAccel(Accel):
             raise ValueError(f"bvh: {n} triangles need depth {need} with max_leaf_size="
                              f"{self.param('max_leaf_size')} > max_depth={self.param('max_depth')}")
 
+    @classmethod
+    def variants(cls):
+        out = [("default", {})]
+        for b in BUILDERS:
+            for t in TRAVERSALS:
+                out.append((f"{b}-{t}", {"builder": b, "traversal": t}))
+        return out
+
+    def planes(self):
+        """Node box faces (lower and upper, every node), as stored."""
+        nodes = self.arrays["nodes"].numpy()
+        return [np.unique(np.concatenate([nodes["lo"][:, k], nodes["hi"][:, k]])).astype(np.float32)
+                for k in range(3)]
+
     def build_bytes_estimate(self) -> int:
         """Upper bound of the build's peak memory, from the array sizes _build allocates."""
         n = self.scene.num_triangles

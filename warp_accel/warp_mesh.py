@@ -14,10 +14,14 @@ class WarpMeshAccel(Accel):
 
     @classmethod
     def defaults(cls):
-        return {"bvh_constructor": "sah", "bvh_leaf_size": None}
+        # interval="exact": the reference, tmin <= t < tmax exactly on the float64 plane-distance t;
+        # "warp": Warp's own calls as a user writes them (no tmin; Warp's t; what speed is compared to)
+        return {"bvh_constructor": "sah", "bvh_leaf_size": None, "interval": "exact"}
 
     def _check_params(self):
         super()._check_params()
+        if self.param("interval") not in ("exact", "warp"):
+            raise ValueError(f"warp_mesh: interval must be 'exact' or 'warp', got {self.param('interval')!r}")
         if self.triangle_test != "watertight":
             raise ValueError("warp_mesh uses Warp's own triangle test; triangle_test='fast' does not apply")
 
@@ -30,6 +34,9 @@ class WarpMeshAccel(Accel):
         self.arrays["indices"] = idx
         h = K.WarpMeshHandle()
         h.mesh = self.mesh.id
+        h.points = pts
+        h.indices = idx
+        h.exact = 1 if self.param("interval") == "exact" else 0
         self.handle = h
 
     def extra_memory_bytes(self):

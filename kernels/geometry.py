@@ -159,6 +159,27 @@ def ray_valid(ray: Ray) -> bool:
 
 
 @wp.func
+def ray_flag(o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> int:
+    """0 for a valid ray; else the first problem: 1 origin NaN/inf, 2 direction NaN/inf, 3 zero
+    direction, 4 NaN interval, 5 tmin > tmax, 6 tmin < 0 (messages in accel.RAY_FLAG_MESSAGES)."""
+    for k in range(3):
+        if not (wp.abs(o[k]) < INF):
+            return 1
+    for k in range(3):
+        if not (wp.abs(d[k]) < INF):
+            return 2
+    if not (wp.abs(d[0]) + wp.abs(d[1]) + wp.abs(d[2]) > 0.0):
+        return 3
+    if tmin != tmin or tmax != tmax:
+        return 4
+    if tmin > tmax:
+        return 5
+    if tmin < 0.0:
+        return 6
+    return 0
+
+
+@wp.func
 def empty_hit() -> Hit:
     h = Hit()
     h.t = INF

@@ -4,7 +4,10 @@ import numpy as np
 import pytest
 import warp as wp
 
-import warp_accel as wa
+# the test session's own choice (the library changes no Warp setting): no greeting, no module lines
+wp.config.log_level = wp.LOG_WARNING
+
+import warp_accel as wa  # noqa: E402
 
 # Kinds judged by the hard-case suite; warp_mesh is the reference itself and is judged separately.
 ALL_KINDS = wa.kinds()

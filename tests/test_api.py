@@ -8,6 +8,7 @@ import trimesh
 import warp as wp
 
 import warp_accel as wa
+from conftest import build_cached
 from conftest import ALL_KINDS, STRUCTURE_KINDS, cuda_available
 
 TRI_V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
@@ -63,7 +64,7 @@ def test_trace_rejects_bad_rays(kind):
         accel.trace(o, d, tmin=2.0, tmax=1.0)
     with pytest.raises(ValueError, match="shape"):
         accel.trace(o[:, :2], d)
-    with pytest.raises(ValueError, match="rows"):
+    with pytest.raises(ValueError, match="leading shape"):
         accel.trace(np.repeat(o, 2, 0), d)
     with pytest.raises(TypeError, match="floating point"):
         accel.trace(o.astype(np.int32), d)
@@ -195,3 +196,90 @@ def test_cuda_matches_cpu(kind):
     gpu_any = gpu_accel.trace(o, d, any_hit=True)
     cpu_any = wa.build(s, kind, device="cpu").trace(o, d, any_hit=True)
     np.testing.assert_array_equal(gpu_any.prim != -1, cpu_any.prim != -1)
+
+
+@pytest.mark.parametrize("kind", ["bvh", "warp_mesh"])
+def test_trace_input_kinds_and_shapes(kind):
+    """numpy f32/f64, wp.array (vec3 and float (..., 3)), objects with __array__; leading shapes
+    (H, W, 3) and a single (3,) ray; results identical to the (N, 3) float32 path, in the input's kind."""
+    from scenes.procedural import make_scene
+    from warp_accel import rays
+
+    scene = make_scene("sphere", seed=0)
+    accel = build_cached(scene, kind)
+    o, d = rays.camera_rays(scene, 8, 6)
+    ref = accel.trace(o, d)
+    h = accel.trace(o.reshape(6, 8, 3).astype(np.float64), d.reshape(6, 8, 3).astype(np.float64))
+    assert h.t.shape == (6, 8)
+    np.testing.assert_array_equal(h.t.reshape(-1), ref.t)
+    np.testing.assert_array_equal(h.prim.reshape(-1), ref.prim)
+    one = accel.trace(o[5], d[5])
+    assert one.t.shape == () and one.t == ref.t[5] and one.prim == ref.prim[5]
+    # wp.array in -> wp.array out, on the structure's device, no host copy of the inputs
+    ow = wp.array(o, dtype=wp.vec3, device=accel.device)
+    dw = wp.array(d, dtype=wp.vec3, device=accel.device)
+    hw = accel.trace(ow, dw)
+    assert isinstance(hw.t, wp.array) and hw.t.device == accel.device
+    np.testing.assert_array_equal(hw.t.numpy(), ref.t)
+    np.testing.assert_array_equal(hw.hit.numpy(), ref.hit)
+    hf = accel.trace(wp.array(o.reshape(6, 8, 3)), wp.array(d.reshape(6, 8, 3)))
+    assert tuple(hf.t.shape) == (6, 8)
+    np.testing.assert_array_equal(hf.t.numpy().reshape(-1), ref.t)
+    # reuse of preallocated results
+    again = accel.trace(ow, dw, out=hw)
+    assert again is hw
+    np.testing.assert_array_equal(hw.prim.numpy(), ref.prim)
+    # any object numpy can read (__array__)
+
+    class Wrapped:
+        def __init__(self, a):
+            self.a = a
+
+        def __array__(self, dtype=None, copy=None):
+            return self.a
+
+    hx = accel.trace(Wrapped(o), Wrapped(d))
+    np.testing.assert_array_equal(hx.t, ref.t)
+    # per-ray intervals with the leading shape
+    hs = accel.trace(o.reshape(6, 8, 3), d.reshape(6, 8, 3), tmax=np.full((6, 8), np.inf, np.float32))
+    np.testing.assert_array_equal(hs.t.reshape(-1), ref.t)
+    with pytest.raises(ValueError, match="leading shape"):
+        accel.trace(o.reshape(6, 8, 3), d)
+    with pytest.raises(TypeError, match="floating point"):
+        accel.trace(wp.array(o.astype(np.int32)), dw)
+    with pytest.raises(ValueError, match=r"ray \(2, 3\).*zero"):
+        dd = d.reshape(6, 8, 3).copy()
+        dd[2, 3] = 0.0
+        accel.trace(o.reshape(6, 8, 3), dd)
+
+
+@pytest.mark.parametrize("kind", ALL_KINDS)
+def test_pickle_and_save_load_round_trip(kind, tmp_path):
+    """Built structures pickle (multiprocessing, data loaders) and save/load; hits are bit-identical."""
+    import pickle
+
+    from scenes.procedural import make_scene
+    from warp_accel import rays
+
+    scene = make_scene("room")
+    accel = build_cached(scene, kind)
+    o, d = rays.camera_rays(scene, 24, 16)
+    ref = accel.trace(o, d)
+    back = pickle.loads(pickle.dumps(accel))
+    accel.save(tmp_path / "a.wacc")
+    loaded = wa.load(tmp_path / "a.wacc", device="cpu")
+    for other in (back, loaded):
+        assert other.kind == kind and other.stats["memory_bytes"] == accel.stats["memory_bytes"]
+        h = other.trace(o, d)
+        for f in ("t", "prim", "u", "v", "cost"):
+            np.testing.assert_array_equal(getattr(h, f), getattr(ref, f))
+
+
+def test_import_changes_no_warp_setting():
+    import subprocess
+    import sys
+
+    code = ("import warp as wp; before = (wp.config.log_level, wp.config.mode, wp._src.context.runtime); "
+            "import warp_accel; after = (wp.config.log_level, wp.config.mode, wp._src.context.runtime); "
+            "assert before == after, (before, after)")
+    subprocess.run([sys.executable, "-c", code], check=True)

@@ -6,13 +6,10 @@
     hits = accel.trace(origins, directions)
 """
 
-import warp as _wp
+# Importing changes no Warp setting (log level, quiet mode, initialisation): those are the
+# application's. Warp initialises itself on first use.
 
-# keep test and benchmark output readable: no greeting, no per-module load lines
-_wp.config.log_level = _wp.LOG_WARNING
-_wp.init()
-
-from .accel import Accel, Hits, build, kinds, register  # noqa: E402
+from .accel import Accel, Hits, build, kinds, load, register  # noqa: E402
 from .scene import Scene, load_scene, scenes_dir  # noqa: E402
 from .compare import Comparison, Oracle, compare  # noqa: E402
 
@@ -26,4 +23,4 @@ for _name in ("uniform_grid", "two_level_grid", "irregular_grid", "bvh", "kdtree
         if _e.name != f"{__name__}.{_name}":
             raise
 
-__all__ = ["Accel", "Comparison", "Hits", "Oracle", "Scene", "build", "compare", "kinds", "load_scene", "register", "scenes_dir"]
+__all__ = ["Accel", "Comparison", "Hits", "Oracle", "Scene", "build", "compare", "kinds", "load", "load_scene", "register", "scenes_dir"]

@@ -52,16 +52,22 @@ class Hits:
     tests: np.ndarray = None
 
     @property
-    def visits(self) -> np.ndarray:
-        """Node or cell visits per ray."""
-        return self.cost - (0 if self.tests is None else self.tests)
+    def visits(self):
+        """Node or cell visits per ray (numpy)."""
+        cost = self.cost.numpy() if isinstance(self.cost, wp.array) else np.asarray(self.cost)
+        tests = 0 if self.tests is None else (self.tests.numpy() if isinstance(self.tests, wp.array)
+                                             else np.asarray(self.tests))
+        return cost - tests
 
     def __len__(self):
         return len(self.t)
 
     @property
-    def hit(self) -> np.ndarray:
-        """True where the ray hit (a warp_mesh any-hit reports prim = -2: hit, face unknown)."""
+    def hit(self):
+        """True where the ray hit (a warp_mesh any-hit reports prim = -2: hit, face unknown); the
+        same kind as the fields (for wp.arrays: a bool wp.array on their device, computed via host)."""
+        if isinstance(self.prim, wp.array):
+            return wp.array(self.prim.numpy() != -1, dtype=wp.bool, device=self.prim.device)
         return self.prim != -1
 
 
@@ -71,6 +77,7 @@ INTERLEAVE_BLOCK = wp.constant(64)
 def make_trace_kernel(handle_type, closest_fn, any_fn):
     """One batch kernel per structure: ray i of the (sub)range calls the structure's query."""
     from .kernels.geometry import Hit, direction_scale  # noqa: F401  (kernel closure needs the type importable)
+    from .kernels.geometry import ray_flag
 
     # fuse_fp off: FMA contraction would round the two edge functions of a shared edge differently,
     # which breaks the watertight test (no speed difference measured on CPU).
@@ -90,6 +97,8 @@ def make_trace_kernel(handle_type, closest_fn, any_fn):
         out_v: wp.array(dtype=float),
         out_cost: wp.array(dtype=int),
         out_tests: wp.array(dtype=int),
+        validate: int,
+        out_flags: wp.array(dtype=wp.int8),
     ):
         # blocks of INTERLEAVE_BLOCK rays, block first, first + stride, ...: one launch per host
         # thread, interleaved so every thread gets a fair share of the expensive rays; whole blocks
@@ -98,6 +107,8 @@ def make_trace_kernel(handle_type, closest_fn, any_fn):
         i = ((tid // INTERLEAVE_BLOCK) * stride + first) * INTERLEAVE_BLOCK + tid % INTERLEAVE_BLOCK
         if i >= origins.shape[0]:
             return
+        if validate != 0:
+            out_flags[i] = wp.int8(ray_flag(origins[i], directions[i], tmins[i], tmaxs[i]))
         # exact power-of-two rescale: identical results for ordinary directions, and directions whose
         # components are all tiny (e.g. (0, 0, 1e-30)) are not mistaken for zero
         s = direction_scale(directions[i])
@@ -116,53 +127,104 @@ def make_trace_kernel(handle_type, closest_fn, any_fn):
     return trace_kernel
 
 
-def _ray_array(x, name, n=None):
+# what geometry.ray_flag codes mean, for the error message
+RAY_FLAG_MESSAGES = {1: "an origin contains NaN or inf", 2: "a direction contains NaN or inf", 3: "a direction is zero",
+                     4: "tmin or tmax is NaN", 5: "tmin > tmax", 6: "tmin < 0"}
+
+
+class _Rays:
+    """A ray batch as flat device arrays, and how to give results back in the caller's kind and shape."""
+
+    def __init__(self, origins, directions, tmin, tmax, device):
+        self.device = device
+        o, self.kind, self.shape, keep_o = _vec3_array(origins, "origins", device)
+        d, _, dshape, keep_d = _vec3_array(directions, "directions", device)
+        if dshape != self.shape:
+            raise ValueError(f"origins and directions must have the same leading shape, got {self.shape} and {dshape}")
+        self.o, self.d = o, d
+        self.n = int(np.prod(self.shape, dtype=np.int64))
+        self.t0 = _interval(tmin, "tmin", self.shape, self.n, device)
+        self.t1 = _interval(tmax, "tmax", self.shape, self.n, device)
+        self._keep = (keep_o, keep_d)  # host buffers the device arrays alias
+
+    def wrap(self, arrays):
+        """Hits in the caller's kind: numpy in -> numpy out, wp.array in -> wp.array out (on the
+        structure's device), a torch tensor in -> torch tensors; leading shape restored."""
+        out = {}
+        for k, a in arrays.items():
+            if self.kind == "numpy":
+                out[k] = a.numpy().reshape(self.shape)
+            elif self.kind == "torch":
+                out[k] = wp.to_torch(a).reshape(self.shape)
+            else:
+                out[k] = a.reshape(self.shape) if self.shape != (self.n,) else a
+        return Hits(**out)
+
+
+def _kind_of(x):
     if isinstance(x, wp.array):
-        x = x.numpy()
-    x = np.asarray(x)
-    if x.dtype.kind != "f":
-        raise TypeError(f"{name} must be floating point, got dtype {x.dtype}")
-    if x.ndim != 2 or x.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {x.shape}")
-    if n is not None and x.shape[0] != n:
-        raise ValueError(f"{name} has {x.shape[0]} rows, origins have {n}")
-    return np.ascontiguousarray(x, dtype=np.float32)
+        return "warp"
+    if type(x).__module__.split(".")[0] == "torch":
+        return "torch"
+    return "numpy"
 
 
-def _interval_array(x, name, n):
-    x = np.asarray(x.numpy() if isinstance(x, wp.array) else x)
-    if x.dtype.kind not in "fiu":
-        raise TypeError(f"{name} must be a number or an array of numbers, got dtype {x.dtype}")
-    if x.ndim == 0:
-        x = np.full(n, float(x), dtype=np.float32)
-    elif x.shape != (n,):
-        raise ValueError(f"{name} must be a scalar or have shape ({n},), got {x.shape}")
-    x = x.astype(np.float32)
-    if np.isnan(x).any():
-        raise ValueError(f"{name} contains NaN")
-    return x
+def _vec3_array(x, name, device):
+    """(array of vec3 on device, input kind, leading shape, host buffer kept alive)."""
+    kind = _kind_of(x)
+    if kind == "torch":
+        if not x.dtype.is_floating_point:
+            raise TypeError(f"{name} must be floating point, got {x.dtype}")
+        x = wp.from_torch(x.detach().float().contiguous())
+    if isinstance(x, wp.array):
+        if x.dtype == wp.vec3:
+            shape = tuple(x.shape)
+            flat = x if x.ndim == 1 and x.is_contiguous else x.contiguous().flatten()
+        else:
+            if x.dtype not in (wp.float32, wp.float64, wp.float16):
+                raise TypeError(f"{name} must be floating point, got {wp.types.type_repr(x.dtype)}")
+            if x.ndim < 1 or x.shape[-1] != 3:
+                raise ValueError(f"{name} must have shape (..., 3), got {tuple(x.shape)}")
+            shape = tuple(x.shape[:-1])
+            if x.dtype != wp.float32 or not x.is_contiguous:
+                x = wp.array(x.numpy().astype(np.float32), device=x.device)  # documented copy
+            count = int(np.prod(shape, dtype=np.int64))
+            flat = x.reshape((count, 3)).view(wp.vec3)
+        if flat.device != device:
+            flat = flat.to(device)  # documented copy across devices
+        return flat, kind, shape, None
+    a = np.asarray(x)
+    if a.dtype.kind != "f":
+        raise TypeError(f"{name} must be floating point, got dtype {a.dtype}")
+    if a.ndim < 1 or a.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape (..., 3), got {a.shape}")
+    shape = a.shape[:-1]
+    host = np.ascontiguousarray(a.reshape(-1, 3), dtype=np.float32)
+    if device.is_cpu:
+        return wp.array(host, dtype=wp.vec3, device=device, copy=False), kind, shape, host
+    return wp.array(host, dtype=wp.vec3, device=device), kind, shape, None
 
 
-def prepare_rays(origins, directions, tmin, tmax, validate=True):
-    """Checks and converts a ray batch; returns float32 numpy (o, d, tmin, tmax)."""
-    o = _ray_array(origins, "origins")
-    d = _ray_array(directions, "directions", o.shape[0])
-    n = o.shape[0]
-    t0 = _interval_array(tmin, "tmin", n)
-    t1 = _interval_array(tmax, "tmax", n)
-    if validate:
-        if not np.all(np.isfinite(o)):
-            raise ValueError("origins contain NaN or inf")
-        if not np.all(np.isfinite(d)):
-            raise ValueError("directions contain NaN or inf")
-        zero = ~np.any(d != 0.0, axis=1)
-        if zero.any():
-            raise ValueError(f"{int(zero.sum())} directions are zero (first: ray {int(np.argmax(zero))})")
-        if np.any(t0 > t1):
-            raise ValueError(f"tmin > tmax for {int((t0 > t1).sum())} rays (first: ray {int(np.argmax(t0 > t1))})")
-        if np.any(t0 < 0.0):
-            raise ValueError("tmin must be >= 0")
-    return o, d, t0, t1
+def _interval(x, name, shape, n, device):
+    if isinstance(x, wp.array) or _kind_of(x) == "torch":
+        a = wp.from_torch(x.detach().float().contiguous()) if _kind_of(x) == "torch" else x
+        if tuple(a.shape) != tuple(shape) and not (a.ndim == 1 and a.shape[0] == n and len(shape) == 1):
+            raise ValueError(f"{name} must be a scalar or have the rays' leading shape {shape}, got {tuple(a.shape)}")
+        if a.dtype != wp.float32:
+            a = wp.array(a.numpy().astype(np.float32), device=device)
+        a = a.flatten() if a.ndim > 1 else a
+        return a if a.device == device else a.to(device)
+    a = np.asarray(x)
+    if a.dtype.kind not in "fiu":
+        raise TypeError(f"{name} must be a number or an array of numbers, got dtype {a.dtype}")
+    if a.ndim == 0:
+        v = float(a)
+        if np.isnan(v):
+            raise ValueError(f"{name} is NaN")
+        return wp.full(n, v, dtype=float, device=device)
+    if a.shape != tuple(shape):
+        raise ValueError(f"{name} must be a scalar or have the rays' leading shape {tuple(shape)}, got {a.shape}")
+    return wp.array(np.ascontiguousarray(a.reshape(-1), dtype=np.float32), dtype=float, device=device)
 
 
 class Accel:
@@ -273,29 +335,45 @@ class Accel:
             Accel._kernel_cache[key] = make_trace_kernel(cls.handle_type, cls.closest_fn, cls.any_fn)
         return Accel._kernel_cache[key]
 
-    def trace(self, origins, directions, tmin=0.0, tmax=np.inf, any_hit=False, threads=None, validate=True) -> Hits:
-        """Traces a batch. ``threads``: CPU host threads (default all cores; 1 = one launch)."""
-        o, d, t0, t1 = prepare_rays(origins, directions, tmin, tmax, validate)
-        n = o.shape[0]
-        dev = self.device
-        buf = dict(
-            o=wp.array(o, dtype=wp.vec3, device=dev),
-            d=wp.array(d, dtype=wp.vec3, device=dev),
-            t0=wp.array(t0, dtype=float, device=dev),
-            t1=wp.array(t1, dtype=float, device=dev),
-        )
-        out = dict(
-            t=wp.empty(n, dtype=float, device=dev),
-            prim=wp.empty(n, dtype=int, device=dev),
-            u=wp.empty(n, dtype=float, device=dev),
-            v=wp.empty(n, dtype=float, device=dev),
-            cost=wp.empty(n, dtype=int, device=dev),
-            tests=wp.empty(n, dtype=int, device=dev),
-        )
-        self.trace_device(buf["o"], buf["d"], buf["t0"], buf["t1"], any_hit, out, threads)
-        return Hits(**{k: a.numpy() for k, a in out.items()})
+    def trace(self, origins, directions, tmin=0.0, tmax=np.inf, any_hit=False, threads=None, validate=True,
+              out=None) -> Hits:
+        """Traces a batch of rays (..., 3): numpy (any float dtype, converted to float32), wp.array
+        (vec3 or float (..., 3); on the structure's device no copy is made, on another device it is
+        copied there) or torch tensors; results come back in the same kind and leading shape.
+        ``threads``: CPU host threads (default all cores; 1 = one launch). ``validate`` checks every
+        ray inside the trace kernel and raises ValueError naming the first bad one. ``out``: Hits
+        of wp.arrays from an earlier call with the same number of rays, reused."""
+        rays = _Rays(origins, directions, tmin, tmax, self.device)
+        n, dev = rays.n, self.device
+        if out is not None:
+            arrays = {k: getattr(out, k) for k in ("t", "prim", "u", "v", "cost", "tests")}
+            for k, a in arrays.items():
+                if not isinstance(a, wp.array) or a.size != n or a.device != dev:
+                    raise ValueError(f"out.{k} must be a wp.array of {n} elements on {dev}")
+            arrays = {k: (a.flatten() if a.ndim > 1 else a) for k, a in arrays.items()}
+        else:
+            arrays = dict(
+                t=wp.empty(n, dtype=float, device=dev),
+                prim=wp.empty(n, dtype=int, device=dev),
+                u=wp.empty(n, dtype=float, device=dev),
+                v=wp.empty(n, dtype=float, device=dev),
+                cost=wp.empty(n, dtype=int, device=dev),
+                tests=wp.empty(n, dtype=int, device=dev),
+            )
+        flags = wp.zeros(n, dtype=wp.int8, device=dev) if validate else None
+        self.trace_device(rays.o, rays.d, rays.t0, rays.t1, any_hit, arrays, threads, flags=flags)
+        if validate and n:
+            f = flags.numpy()
+            bad = np.flatnonzero(f)
+            if len(bad):
+                first = int(bad[0])
+                where = tuple(int(i) for i in np.unravel_index(first, rays.shape)) if len(rays.shape) > 1 else first
+                raise ValueError(f"{len(bad)} invalid rays; first: ray {where}: {RAY_FLAG_MESSAGES[int(f[first])]}")
+        if out is not None:
+            return out
+        return rays.wrap(arrays)
 
-    def trace_device(self, o, d, t0, t1, any_hit, out, threads=None):
+    def trace_device(self, o, d, t0, t1, any_hit, out, threads=None, flags=None):
         """Traces rays already on the device into ``out`` (dict of t, prim, u, v, cost and optionally
         tests arrays; a missing tests array is allocated). No validation or copies: this is what the
         benchmark times."""
@@ -307,6 +385,9 @@ class Accel:
         n = o.shape[0]
         if "tests" not in out:
             out["tests"] = wp.empty(n, dtype=int, device=dev)
+        validate = 0 if flags is None else 1
+        if flags is None:
+            flags = wp.empty(1, dtype=wp.int8, device=dev)
         block = int(INTERLEAVE_BLOCK)
         n_blocks = (n + block - 1) // block
 
@@ -315,7 +396,7 @@ class Accel:
                 kernel,
                 count * block,
                 [handle, o, d, t0, t1, flag, first, stride, out["t"], out["prim"], out["u"], out["v"], out["cost"],
-                 out["tests"]],
+                 out["tests"], validate, flags],
                 device=dev,
             )
 
@@ -324,3 +405,127 @@ class Accel:
 
     def __repr__(self):
         return f"<{self.kind} on {self.scene!r}, {self.stats.get('memory_bytes', 0) / 2**20:.2f} MiB>"
+
+
+# ---------------------------------------------------------------- pickling and save / load
+# A built structure is its Python attributes plus device arrays and wp.structs (its handle). They are
+# encoded generically: wp.arrays become numpy arrays (the same array referenced twice stays one array),
+# structs become (module, name, fields). Loading rebuilds them on the chosen device: bit-identical hits.
+
+
+def _struct_ref(struct_obj):
+    cls = struct_obj.cls
+    return cls.__module__, cls.__qualname__
+
+
+def _resolve_struct(ref):
+    import importlib
+
+    module, name = ref
+    obj = importlib.import_module(module)
+    for part in name.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _is_struct_instance(x):
+    return hasattr(x, "_cls") and hasattr(getattr(x, "_cls"), "vars") and hasattr(x, "numpy_value")
+
+
+def _encode(x, memo, blobs):
+    if isinstance(x, wp.array):
+        key = id(x)
+        if key not in memo:
+            dtype = x.dtype
+            dt = ("struct", _struct_ref(dtype)) if isinstance(dtype, wp._src.codegen.Struct) else ("type", dtype)
+            memo[key] = len(blobs)
+            blobs.append((x.numpy(), dt))
+        return ("__wparray__", memo[key])
+    if _is_struct_instance(x):
+        fields = {name: _encode(getattr(x, name), memo, blobs) for name in x._cls.vars}
+        return ("__wpstruct__", _struct_ref(x._cls), fields)
+    if isinstance(x, dict):
+        return ("__dict__", {k: _encode(v, memo, blobs) for k, v in x.items()})
+    if isinstance(x, (list, tuple)):
+        return ("__seq__", type(x) is tuple, [_encode(v, memo, blobs) for v in x])
+    if isinstance(x, wp._src.context.Device):
+        return ("__device__", str(x))
+    return ("__plain__", x)
+
+
+def _decode(x, blobs, device, cache):
+    tag = x[0]
+    if tag == "__wparray__":
+        i = x[1]
+        if i not in cache:
+            data, (kind, dt) = blobs[i]
+            dtype = _resolve_struct(dt) if kind == "struct" else dt
+            cache[i] = wp.array(data, dtype=dtype, device=device)
+        return cache[i]
+    if tag == "__wpstruct__":
+        s = _resolve_struct(x[1])()
+        for name, v in x[2].items():
+            setattr(s, name, _decode(v, blobs, device, cache))
+        return s
+    if tag == "__dict__":
+        return {k: _decode(v, blobs, device, cache) for k, v in x[1].items()}
+    if tag == "__seq__":
+        seq = [_decode(v, blobs, device, cache) for v in x[2]]
+        return tuple(seq) if x[1] else seq
+    if tag == "__device__":
+        return device
+    return x[1]
+
+
+def _accel_getstate(self):
+    if getattr(self, "rebuild_on_load", False):
+        return {"rebuild": True, "kind": self.kind, "scene": self.scene, "triangle_test": self.triangle_test,
+                "params": dict(self.params), "device": str(self.device)}
+    blobs = []
+    attrs = {k: v for k, v in self.__dict__.items() if k not in ("scene",)}
+    enc = _encode(attrs, {}, blobs)
+    return {"rebuild": False, "scene": self.scene, "attrs": enc, "blobs": blobs, "device": str(self.device)}
+
+
+def _accel_setstate(self, state, device=None):
+    device = wp.get_device(device if device is not None else state["device"])
+    if state["rebuild"]:
+        fresh = type(self)(state["scene"], device=device, triangle_test=state["triangle_test"], **state["params"])
+        self.__dict__.update(fresh.__dict__)
+        return
+    self.__dict__.update(_decode(state["attrs"], state["blobs"], device, {}))
+    self.scene = state["scene"]
+    self.device = device
+    self.stats["device"] = str(device)
+    self._load_modules()
+
+
+Accel.__getstate__ = _accel_getstate
+Accel.__setstate__ = _accel_setstate
+
+
+def _save(self, path):
+    """Writes the built structure to ``path`` (a pickle of numpy arrays and plain values; load with
+    ``warp_accel.load``). Only load files you trust: this is pickle."""
+    import pickle
+
+    with open(path, "wb") as f:
+        pickle.dump(self, f, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+Accel.save = _save
+
+
+def load(path, device=None) -> "Accel":
+    """Reads a structure written by ``accel.save(path)`` onto ``device`` (default: the device it was
+    saved from). Only load files you trust: this is pickle."""
+    import pickle
+
+    with open(path, "rb") as f:
+        state_obj = pickle.load(f)
+    if device is None:
+        return state_obj
+    state = state_obj.__getstate__()
+    out = object.__new__(type(state_obj))
+    _accel_setstate(out, state, device)
+    return out

@@ -57,6 +57,11 @@ class Scene:
         self.faces = np.ascontiguousarray(f.astype(np.int32))
         self._device_cache = {}
 
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_device_cache"] = {}  # device copies are made again on demand
+        return state
+
     @property
     def num_triangles(self) -> int:
         return int(self.faces.shape[0])

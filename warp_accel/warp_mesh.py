@@ -11,6 +11,7 @@ class WarpMeshAccel(Accel):
     handle_type = K.WarpMeshHandle
     closest_fn = K.warp_mesh_closest_hit
     any_fn = K.warp_mesh_any_hit
+    rebuild_on_load = True  # wp.Mesh lives in native memory: pickling rebuilds it (deterministic)
 
     @classmethod
     def defaults(cls):

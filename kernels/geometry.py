@@ -36,7 +36,8 @@ class Ray:
 
 @wp.struct
 class Hit:
-    """Result of one query. t = +inf and prim = -1 on a miss; u, v weight vertices 1 and 2;
+    """Result of one query. t = +inf and prim = -1 on a miss; u, v weight vertices 0 and 1 (as
+    wp.mesh_query_ray: the hit point is u*v0 + v*v1 + (1-u-v)*v2);
     cost counts visited cells/nodes, tests the triangles tested (the trace kernel reports cost + tests
     as hits.cost, for the cost heatmap, and tests separately)."""
 
@@ -229,19 +230,19 @@ def intersect_watertight(ray: Ray, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, tmin: 
     by = b[ray.ky] - ray.sy * bz_
     cx = c[ray.kx] - ray.sx * cz_
     cy = c[ray.ky] - ray.sy * cz_
-    uu = cx * by - cy * bx
-    vv = ax * cy - ay * cx
-    ww = bx * ay - by * ax
-    if uu == 0.0 or vv == 0.0 or ww == 0.0:
-        cxd = wp.float64(cx)
-        cyd = wp.float64(cy)
-        bxd = wp.float64(bx)
-        byd = wp.float64(by)
-        axd = wp.float64(ax)
-        ayd = wp.float64(ay)
-        uu = float(cxd * byd - cyd * bxd)
-        vv = float(axd * cyd - ayd * cxd)
-        ww = float(bxd * ayd - byd * axd)
+    # The three 2x2 determinants in float64: products of float32 values are exact there, so each
+    # determinant is rounded once whether or not the compiler contracts it into an FMA. A shared edge
+    # therefore gets exactly opposite values in its two triangles under any module options (a user
+    # kernel calling our queries compiles with Warp's default fuse_fp=True) and no ray leaks.
+    cxd = wp.float64(cx)
+    cyd = wp.float64(cy)
+    bxd = wp.float64(bx)
+    byd = wp.float64(by)
+    axd = wp.float64(ax)
+    ayd = wp.float64(ay)
+    uu = float(cxd * byd - cyd * bxd)
+    vv = float(axd * cyd - ayd * cxd)
+    ww = float(bxd * ayd - byd * axd)
     miss = wp.vec3(INF, 0.0, 0.0)
     if (uu < 0.0 or vv < 0.0 or ww < 0.0) and (uu > 0.0 or vv > 0.0 or ww > 0.0):
         return miss
@@ -253,7 +254,7 @@ def intersect_watertight(ray: Ray, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, tmin: 
     tt = plane_distance_f64(ray, v0, v1, v2)
     if not (tt >= tmin and tt < tmax):
         return miss
-    return wp.vec3(tt, vv / det, ww / det)
+    return wp.vec3(tt, uu / det, vv / det)  # Warp's convention: u, v weight vertices 0 and 1
 
 
 @wp.func
@@ -276,7 +277,7 @@ def intersect_fast(ray: Ray, v0: wp.vec3, e1: wp.vec3, e2: wp.vec3, tmin: float,
     tt = wp.dot(e2, q) * inv
     if not (tt >= tmin and tt < tmax):
         return miss
-    return wp.vec3(tt, u, v)
+    return wp.vec3(tt, 1.0 - u - v, u)  # Warp's convention: weights of vertices 0 and 1
 
 
 @wp.func

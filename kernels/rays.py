@@ -32,9 +32,10 @@ def hit_frame(
     p0 = verts[prim * 3]
     p1 = verts[prim * 3 + 1]
     p2 = verts[prim * 3 + 2]
+    # Warp's convention: u, v weight vertices 0 and 1
     uu = wp.clamp(u, 0.0, 1.0)
     vv = wp.clamp(v, 0.0, 1.0 - uu)
-    p = p0 + uu * (p1 - p0) + vv * (p2 - p0)
+    p = p2 + uu * (p0 - p2) + vv * (p1 - p2)
     n = wp.cross(p1 - p0, p2 - p0)
     ln = wp.length(n)
     if ln > 0.0 and ln == ln:

@@ -56,8 +56,8 @@ def warp_mesh_closest_hit(h: WarpMeshHandle, o: wp.vec3, d: wp.vec3, tmin: float
         if q0.result:
             best.t = q0.t
             best.prim = q0.face
-            best.u = q0.v
-            best.v = 1.0 - q0.u - q0.v
+            best.u = q0.u
+            best.v = q0.v
         return best
     dmax = wp.max(wp.max(wp.abs(d[0]), wp.abs(d[1])), wp.abs(d[2]))
     omax = wp.max(wp.max(wp.abs(o[0]), wp.abs(o[1])), wp.abs(o[2]))
@@ -81,9 +81,8 @@ def warp_mesh_closest_hit(h: WarpMeshHandle, o: wp.vec3, d: wp.vec3, tmin: float
         if t >= tmin:
             best.t = t
             best.prim = q.face
-            # Warp's (u, v) weight vertices 0 and 1; ours weight vertices 1 and 2
-            best.u = q.v
-            best.v = 1.0 - q.u - q.v
+            best.u = q.u  # Warp's convention everywhere: u, v weight vertices 0 and 1
+            best.v = q.v
             return best
         # a face before tmin: start past it, no further than tmin the first time; a face Warp keeps
         # returning at t ~ 0 from there is stepped over by a growing relative step

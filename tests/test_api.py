@@ -74,7 +74,8 @@ def test_trace_rejects_bad_rays(kind):
         accel.trace(o, d, threads=0)
     h = accel.trace(o, d)
     assert h.prim[0] == 0 and abs(h.t[0] - 1.0) < 1e-6
-    assert abs(h.u[0] - 0.2) < 1e-6 and abs(h.v[0] - 0.2) < 1e-6
+    # Warp's convention: u, v weight vertices 0 and 1 (hit point (0.2, 0.2) = 0.6 v0 + 0.2 v1 + 0.2 v2)
+    assert abs(h.u[0] - 0.6) < 1e-6 and abs(h.v[0] - 0.2) < 1e-6
 
 
 @pytest.mark.parametrize("kind", STRUCTURE_KINDS)
@@ -283,3 +284,30 @@ def test_import_changes_no_warp_setting():
             "import warp_accel; after = (wp.config.log_level, wp.config.mode, wp._src.context.runtime); "
             "assert before == after, (before, after)")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@wp.kernel
+def _eval_points(mesh: wp.uint64, prim: wp.array(dtype=int), u: wp.array(dtype=float), v: wp.array(dtype=float),
+                 out: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    if prim[i] >= 0:
+        out[i] = wp.mesh_eval_position(mesh, prim[i], u[i], v[i])
+
+
+@pytest.mark.parametrize("kind", ALL_KINDS)
+def test_barycentrics_in_warps_convention(kind):
+    """wp.mesh_eval_position(mesh, prim, u, v) with our (u, v) gives the hit point o + t d."""
+    from scenes.procedural import make_scene
+    from warp_accel import rays
+
+    scene = make_scene("room")
+    o, d = rays.camera_rays(scene, 32, 24)
+    h = build_cached(scene, kind).trace(o, d)
+    mesh = wp.Mesh(points=wp.array(scene.vertices, dtype=wp.vec3), indices=wp.array(scene.faces.reshape(-1), dtype=int))
+    out = wp.zeros(len(o), dtype=wp.vec3)
+    wp.launch(_eval_points, len(o), [mesh.id, wp.array(h.prim), wp.array(h.u), wp.array(h.v), out])
+    m = h.prim >= 0
+    assert m.mean() > 0.5
+    p = o[m].astype(np.float64) + h.t[m, None].astype(np.float64) * d[m]
+    err = np.linalg.norm(out.numpy()[m] - p, axis=1)
+    assert err.max() < 1e-4 * scene.diagonal, err.max()

@@ -1,0 +1,62 @@
+"""The in-kernel queries, called from a user's own kernel compiled with Warp's default module options
+(fuse_fp=True, i.e. FMA contraction allowed): still watertight, and identical to accel.trace."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from scenes.procedural import make_scene
+
+from conftest import ALL_KINDS, build_cached
+
+_kernels = {}
+
+
+def user_kernel(accel):
+    """What a user writes: a kernel of their own module (default options) calling the structure's
+    closest-hit and any-hit @wp.func on its handle."""
+    key = type(accel).kind
+    if key not in _kernels:
+        handle_type, closest, anyhit = accel.handle_type, accel.closest_fn, accel.any_fn
+
+        @wp.kernel(module="unique")
+        def shade(h: handle_type, o: wp.array(dtype=wp.vec3), d: wp.array(dtype=wp.vec3),
+                  t: wp.array(dtype=float), prim: wp.array(dtype=int), occluded: wp.array(dtype=int)):
+            i = wp.tid()
+            r = closest(h, o[i], d[i], 0.0, 1.0e30)
+            t[i] = r.t
+            prim[i] = r.prim
+            a = anyhit(h, o[i], d[i], 0.0, 1.0e30)
+            occluded[i] = wp.where(a.prim != -1, 1, 0)
+
+        assert shade.module.options.get("fuse_fp", True), "the user kernel must use Warp's default"
+        _kernels[key] = shade
+    return _kernels[key]
+
+
+@pytest.mark.parametrize("kind", ALL_KINDS)
+def test_user_kernel_with_default_options_is_watertight(kind):
+    """Rays from inside a closed sphere through every vertex and edge midpoint: none escapes."""
+    sphere = make_scene("sphere", seed=3)
+    accel = build_cached(sphere, kind)
+    v = sphere.vertices.astype(np.float64)
+    f = sphere.faces
+    targets = np.concatenate([v, 0.5 * (v[f[:, 0]] + v[f[:, 1]]), 0.5 * (v[f[:, 1]] + v[f[:, 2]])])
+    rng = np.random.default_rng(1)
+    c = v.mean(axis=0) + (rng.random(3) - 0.5) * 0.1
+    o = np.repeat(c[None], len(targets), 0).astype(np.float32)
+    d = (targets - c).astype(np.float32)
+    n = len(o)
+    t = wp.empty(n, dtype=float)
+    prim = wp.empty(n, dtype=int)
+    occ = wp.empty(n, dtype=int)
+    wp.launch(user_kernel(accel), n, [accel.handle, wp.array(o, dtype=wp.vec3), wp.array(d, dtype=wp.vec3), t, prim, occ])
+    if kind != "warp_mesh":
+        assert int((prim.numpy() < 0).sum()) == 0, f"{kind}: rays escaped the closed sphere in a user kernel"
+        assert occ.numpy().all()
+    # and the same answers as the library's own trace (compiled with fuse_fp off)
+    ref = accel.trace(o, d)
+    if kind == "warp_mesh":
+        np.testing.assert_array_equal(prim.numpy() >= 0, ref.prim >= 0)
+    else:
+        np.testing.assert_array_equal(t.numpy(), ref.t)

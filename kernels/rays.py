@@ -154,3 +154,40 @@ def random_kernel(
     o = wp.vec3(wp.randf(state, lo[0], hi[0]), wp.randf(state, lo[1], hi[1]), wp.randf(state, lo[2], hi[2]))
     out_o[i] = o
     out_d[i] = wp.sample_unit_sphere_surface(state)
+
+
+@wp.kernel
+def hit_record_kernel(
+    verts: wp.array(dtype=wp.vec3),
+    mesh_ids: wp.array(dtype=int),
+    prim: wp.array(dtype=int),
+    u: wp.array(dtype=float),
+    v: wp.array(dtype=float),
+    d: wp.array(dtype=wp.vec3),
+    face_forward: int,
+    out_normal: wp.array(dtype=wp.vec3),
+    out_point: wp.array(dtype=wp.vec3),
+    out_geom: wp.array(dtype=int),
+):
+    """The optional fields of a hit record: unit geometric normal (winding order, or facing the ray),
+    hit point from the barycentrics (on the triangle), mesh id. NaN / -1 where there is no triangle."""
+    i = wp.tid()
+    pr = prim[i]
+    if pr < 0:
+        out_normal[i] = wp.vec3(wp.nan, wp.nan, wp.nan)
+        out_point[i] = wp.vec3(wp.nan, wp.nan, wp.nan)
+        out_geom[i] = -1
+        return
+    p0 = verts[pr * 3]
+    p1 = verts[pr * 3 + 1]
+    p2 = verts[pr * 3 + 2]
+    n = wp.cross(p1 - p0, p2 - p0)
+    ln = wp.length(n)
+    if ln > 0.0:
+        n = n / ln
+    if face_forward != 0 and wp.dot(n, d[i]) > 0.0:
+        n = -n
+    out_normal[i] = n
+    # Warp's convention: u, v weight vertices 0 and 1
+    out_point[i] = u[i] * p0 + v[i] * p1 + (1.0 - u[i] - v[i]) * p2
+    out_geom[i] = mesh_ids[pr]

@@ -311,3 +311,62 @@ def test_barycentrics_in_warps_convention(kind):
     p = o[m].astype(np.float64) + h.t[m, None].astype(np.float64) * d[m]
     err = np.linalg.norm(out.numpy()[m] - p, axis=1)
     assert err.max() < 1e-4 * scene.diagonal, err.max()
+
+
+@pytest.mark.parametrize("kind", ["bvh", "uniform_grid", "warp_mesh"])
+def test_full_hit_record_against_float64(kind):
+    """fields=("normal", "point", "geom_id"): unit geometric normals (winding order, or facing the
+    ray), points on the triangle, mesh ids; checked in float64."""
+    from scenes.procedural import make_scene
+    from warp_accel import rays
+
+    base = make_scene("room")
+    half = base.num_triangles // 2
+    scene = wa.Scene(base.vertices, base.faces, mesh_ids=(np.arange(base.num_triangles) >= half).astype(np.int32),
+                     mesh_names=["first", "second"])
+    o, d = rays.camera_rays(scene, 32, 24)
+    accel = wa.build(scene, kind)
+    h = accel.trace(o, d, fields=("normal", "point", "geom_id"))
+    hf = accel.trace(o, d, fields=("normal",), face_forward=True)
+    assert h.point.shape == (len(o), 3) and hf.point is None
+    m = h.prim >= 0
+    tv = scene.tri_vertices[h.prim[m]].astype(np.float64)
+    n = np.cross(tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    np.testing.assert_allclose(h.normal[m], n, atol=1e-5)
+    assert np.all(np.einsum("ij,ij->i", hf.normal[m], d[m]) <= 0)
+    p = o[m].astype(np.float64) + h.t[m, None] * d[m]
+    assert np.abs(h.point[m] - p).max() < 1e-4 * scene.diagonal
+    np.testing.assert_array_equal(h.geom_id[m], (h.prim[m] >= half).astype(np.int32))
+    assert np.all(h.geom_id[~m] == -1) and np.isnan(h.normal[~m]).all()
+    with pytest.raises(ValueError, match="unknown fields"):
+        accel.trace(o, d, fields=("colour",))
+
+
+def test_load_scene_keeps_meshes(tmp_path):
+    """glTF nodes and OBJ objects become mesh ids with names; transforms applied."""
+    a = trimesh.creation.box()
+    b = trimesh.creation.icosphere(1)
+    sc = trimesh.Scene()
+    sc.add_geometry(a, node_name="box")
+    sc.add_geometry(b, node_name="ball", transform=trimesh.transformations.translation_matrix([3.0, 0, 0]))
+    for ext in ("glb", "obj"):
+        p = tmp_path / f"two.{ext}"
+        sc.export(p)
+        s = wa.load_scene(p)
+        assert s.num_triangles == len(a.faces) + len(b.faces)
+        counts = sorted(np.bincount(s.mesh_ids).tolist())
+        assert counts == sorted([len(a.faces), len(b.faces)]) and len(s.mesh_names) == 2
+        ball = np.bincount(s.mesh_ids).tolist().index(len(b.faces))
+        centre = s.vertices[s.faces[s.mesh_ids == ball]].reshape(-1, 3).mean(axis=0)
+        assert abs(centre[0] - 3.0) < 0.1  # the node's transform was applied
+    s = wa.Scene.from_trimesh(sc)
+    assert s.mesh_names == ["box", "ball"] and s.num_triangles == 92
+    s2 = wa.Scene.from_meshes([(a.vertices, a.faces), (b.vertices, b.faces)], names=["a", "b"])
+    assert s2.mesh_names == ["a", "b"] and (s2.mesh_ids[: len(a.faces)] == 0).all()
+    (tmp_path / "broken.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 100\n")
+    with pytest.raises(ValueError, match="broken.ply"):
+        wa.load_scene(tmp_path / "broken.ply")
+    (tmp_path / "points.ply").write_bytes(trimesh.PointCloud(np.random.rand(10, 3)).export(file_type="ply"))
+    with pytest.raises(ValueError, match="points.ply"):
+        wa.load_scene(tmp_path / "points.ply")

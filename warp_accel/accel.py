@@ -50,6 +50,9 @@ class Hits:
     v: np.ndarray
     cost: np.ndarray
     tests: np.ndarray = None
+    normal: np.ndarray = None  # (..., 3) unit geometric normal; only when asked (fields=)
+    point: np.ndarray = None  # (..., 3) hit point on the triangle, from the barycentrics
+    geom_id: np.ndarray = None  # mesh id of the hit triangle (scene.mesh_ids), -1 on a miss
 
     @property
     def visits(self):
@@ -127,6 +130,9 @@ def make_trace_kernel(handle_type, closest_fn, any_fn):
     return trace_kernel
 
 
+BASIC_FIELDS = ("t", "prim", "u", "v", "cost", "tests")
+EXTRA_FIELDS = ("normal", "point", "geom_id")
+
 # what geometry.ray_flag codes mean, for the error message
 RAY_FLAG_MESSAGES = {1: "an origin contains NaN or inf", 2: "a direction contains NaN or inf", 3: "a direction is zero",
                      4: "tmin or tmax is NaN", 5: "tmin > tmax", 6: "tmin < 0"}
@@ -152,10 +158,11 @@ class _Rays:
         structure's device), a torch tensor in -> torch tensors; leading shape restored."""
         out = {}
         for k, a in arrays.items():
+            shape = self.shape + ((3,) if a.dtype == wp.vec3 else ())
             if self.kind == "numpy":
-                out[k] = a.numpy().reshape(self.shape)
+                out[k] = a.numpy().reshape(shape)
             elif self.kind == "torch":
-                out[k] = wp.to_torch(a).reshape(self.shape)
+                out[k] = wp.to_torch(a).reshape(shape)
             else:
                 out[k] = a.reshape(self.shape) if self.shape != (self.n,) else a
         return Hits(**out)
@@ -336,13 +343,21 @@ class Accel:
         return Accel._kernel_cache[key]
 
     def trace(self, origins, directions, tmin=0.0, tmax=np.inf, any_hit=False, threads=None, validate=True,
-              out=None) -> Hits:
+              out=None, fields=None, face_forward=False) -> Hits:
         """Traces a batch of rays (..., 3): numpy (any float dtype, converted to float32), wp.array
         (vec3 or float (..., 3); on the structure's device no copy is made, on another device it is
         copied there) or torch tensors; results come back in the same kind and leading shape.
         ``threads``: CPU host threads (default all cores; 1 = one launch). ``validate`` checks every
         ray inside the trace kernel and raises ValueError naming the first bad one. ``out``: Hits
-        of wp.arrays from an earlier call with the same number of rays, reused."""
+        of wp.arrays from an earlier call with the same number of rays, reused. ``fields``: extra
+        fields to compute, any of "normal" (unit geometric normal in winding order; facing against
+        the ray with ``face_forward=True``), "point" (hit point on the triangle), "geom_id" (mesh id,
+        ``scene.mesh_ids``); computed only when asked."""
+        extra = tuple(fields or ())
+        unknown = [f for f in extra if f not in EXTRA_FIELDS + BASIC_FIELDS]
+        if unknown:
+            raise ValueError(f"unknown fields {unknown}; known: {list(BASIC_FIELDS + EXTRA_FIELDS)}")
+        extra = tuple(f for f in EXTRA_FIELDS if f in extra)
         rays = _Rays(origins, directions, tmin, tmax, self.device)
         n, dev = rays.n, self.device
         if out is not None:
@@ -369,7 +384,19 @@ class Accel:
                 first = int(bad[0])
                 where = tuple(int(i) for i in np.unravel_index(first, rays.shape)) if len(rays.shape) > 1 else first
                 raise ValueError(f"{len(bad)} invalid rays; first: ray {where}: {RAY_FLAG_MESSAGES[int(f[first])]}")
+        if extra:
+            from .kernels import rays as RK
+
+            rec = dict(normal=wp.empty(n, dtype=wp.vec3, device=dev), point=wp.empty(n, dtype=wp.vec3, device=dev),
+                       geom_id=wp.empty(n, dtype=int, device=dev))
+            ids = self.scene.mesh_ids_array(dev)
+            wp.launch(RK.hit_record_kernel, n, [self.scene.tri_verts_array(dev), ids, arrays["prim"], arrays["u"],
+                                                 arrays["v"], rays.d, 1 if face_forward else 0, rec["normal"],
+                                                 rec["point"], rec["geom_id"]], device=dev)
+            arrays = dict(arrays, **{k: rec[k] for k in extra})
         if out is not None:
+            for k in extra:
+                setattr(out, k, arrays[k])
             return out
         return rays.wrap(arrays)
 

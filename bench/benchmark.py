@@ -57,6 +57,9 @@ import time
 import numpy as np
 import warp as wp
 
+# the script's own choice (the library changes no Warp setting): no per-module load lines
+wp.config.log_level = wp.LOG_WARNING
+
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 

@@ -17,6 +17,9 @@ import time
 import numpy as np
 import warp as wp
 
+# the script's own choice (the library changes no Warp setting): no per-module load lines
+wp.config.log_level = wp.LOG_WARNING
+
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import warp_accel as wa  # noqa: E402

@@ -12,6 +12,7 @@
 from .accel import Accel, Hits, build, kinds, load, register  # noqa: E402
 from .scene import Scene, load_scene, scenes_dir  # noqa: E402
 from .compare import Comparison, Oracle, compare  # noqa: E402
+from .instances import InstanceHits, Instances, build_instances  # noqa: E402
 
 from . import brute_force as _brute_force  # noqa: E402,F401
 from . import warp_mesh as _warp_mesh  # noqa: E402,F401
@@ -23,4 +24,4 @@ for _name in ("uniform_grid", "two_level_grid", "irregular_grid", "bvh", "kdtree
         if _e.name != f"{__name__}.{_name}":
             raise
 
-__all__ = ["Accel", "Comparison", "Hits", "Oracle", "Scene", "build", "compare", "kinds", "load", "load_scene", "register", "scenes_dir"]
+__all__ = ["Accel", "Comparison", "Hits", "InstanceHits", "Instances", "build_instances", "Oracle", "Scene", "build", "compare", "kinds", "load", "load_scene", "register", "scenes_dir"]

@@ -1,6 +1,7 @@
 """BVH: level-by-level build kernels (median / binned SAH / sweep SAH), the depth-first reorder
-with skip (escape) indices, and three traversals (stackless skip-pointer, ordered with a small
-stack, closest-first with a small heap), each as closest-hit and any-hit queries on the handle.
+with skip (escape) indices, three binary traversals (stackless skip-pointer, ordered with a small
+stack, closest-first with a small heap), and a 4-wide tree collapsed from the binary one with its
+near-to-far traversal; each traversal as closest-hit and any-hit queries on the handle.
 
 Build layout (breadth-first, while building): node n covers slots [start, start + count) of the
 primitive list(s); its children are allocated adjacently (child, child + 1), so a level's nodes
@@ -8,7 +9,15 @@ are contiguous and sorted by start. Each level: evaluate splits (bins or sweep),
 model, depth bound), allocate children (scan), stable partition of the slots. Final layout
 (depth-first): node i's first child is i + 1, its second child is ``first``, and its skip index
 (i + subtree size, the next node when the subtree is done or missed) is ``skip``; a leaf's skip is
-implicitly i + 1 and its field holds -count instead."""
+implicitly i + 1 and its field holds -count instead.
+
+4-wide layout (Bvh4Node, 128 bytes): the SAH-optimal collapse of the binary tree (collapse_costs,
+collapse4_sah_serial) picks up to four binary descendants per wide node; their boxes are copied
+into the node as structure of arrays, leaves keep their contiguous slot ranges (a wide leaf may
+merge a small binary subtree). Queries on the handle need the tree their traversal walks: a build
+keeps the binary nodes only when a binary traversal is selected, the wide nodes only when
+"wide4" is (BvhAccel.keeps_binary / keeps_wide); a query on a build without its tree returns
+misses."""
 
 import warp as wp
 
@@ -34,6 +43,11 @@ RULE_HALVE = wp.constant(3)  # as RULE_INDEX with nleft = c / 2: the fallback (n
 StackI = wp.types.vector(length=64, dtype=wp.int32)
 StackF = wp.types.vector(length=64, dtype=wp.float32)
 HeapI = wp.types.vector(length=32, dtype=wp.int32)
+# The 4-wide traversal's stack. The collapse guarantees it never holds more than WIDE_STACK_SIZE
+# entries (see sah_children); 3 more slots take the unconditional writes of traverse_wide4.
+WIDE_STACK_SIZE = wp.constant(64)
+WStackI = wp.types.vector(length=67, dtype=wp.int32)
+WStackF = wp.types.vector(length=67, dtype=wp.float32)
 HeapF = wp.types.vector(length=32, dtype=wp.float32)
 BinI = wp.types.vector(length=16, dtype=wp.int32)
 BinF = wp.types.vector(length=16, dtype=wp.float32)
@@ -69,11 +83,40 @@ def node_skip(node: BvhNode, i: int) -> int:
 
 
 @wp.struct
+class Bvh4Node:
+    """One 4-wide node, 128 bytes (two cache lines). The boxes of its (up to) four children as
+    structure of arrays: lane k of lo_x is child k's lower x face, and so on, so the four slab
+    tests are the same operations on four lanes. ref[k] is child k: >= 0 an interior child (its
+    wide node index), < 0 a leaf, -1 - (first slot << leaf_bits | count - 1) (leaf_ref), one int
+    that carries a leaf through the traversal stack. ref comes first: it is in the first cache
+    line, so the children's addresses are known as soon as that line arrives (prefetch_child).
+    count[k] is the leaf's size (0: interior child, -1: unused slot), for the build's checks and
+    the tests; the traversal does not read it. Used slots come first; an unused slot has the
+    inverted box lo = +inf, hi = -inf, which ray_box4 misses for every ray, and ref -1 (a valid
+    slot address, only ever prefetched)."""
+
+    ref: wp.vec4i
+    lo_x: wp.vec4
+    hi_x: wp.vec4
+    lo_y: wp.vec4
+    hi_y: wp.vec4
+    lo_z: wp.vec4
+    hi_z: wp.vec4
+    count: wp.vec4i
+
+
+@wp.struct
 class BvhHandle:
     tris: Triangles  # reordered: leaf slot j holds triangle prim_idx[j]
-    nodes: wp.array(dtype=BvhNode)
+    nodes: wp.array(dtype=BvhNode)  # the binary tree (empty when only wide traversals were selected)
     prim_idx: wp.array(dtype=int)
-    num_nodes: int
+    num_nodes: int  # binary nodes (0 when they were not kept)
+    wnodes: wp.array(dtype=Bvh4Node)  # the 4-wide tree collapsed from it (empty unless a wide traversal is selected)
+    num_wnodes: int
+    leaf_bits: int  # wide leaf references: count - 1 in the low leaf_bits bits (see leaf_ref)
+    abs_max: float  # max |coordinate| of the root box (the rays' box slack, see bvh_ray)
+    root_lo: wp.vec3  # the root box, as the binary root node holds it (the wide traversal tests it first)
+    root_hi: wp.vec3
 
 
 # ---------------------------------------------------------------- build helpers
@@ -978,6 +1021,258 @@ def tree_stats(nodes: wp.array(dtype=BvhNode), cost_ratio: float, sah: wp.array(
         wp.atomic_add(sah, 0, rel)
 
 
+# ---------------------------------------------------------------- 4-wide collapse
+
+
+@wp.func
+def leaf_ref(first: int, count: int, leaf_bits: int) -> int:
+    """A leaf as one negative int: -1 - (first << leaf_bits | count - 1) (count >= 1)."""
+    return -1 - ((first << leaf_bits) | (count - 1))
+
+
+@wp.kernel
+def collapse_costs(num_nodes: int, nodes: wp.array(dtype=BvhNode), cost_ratio: float, max_leaf: int,
+                   sub_n: wp.array(dtype=int), sub_first: wp.array(dtype=int), height: wp.array(dtype=int),
+                   fcost: wp.array(dtype=wp.vec4), fsplit: wp.array(dtype=wp.vec4i), leafwin: wp.array(dtype=int)):
+    """One thread, bottom-up (children follow their parent in depth-first order): the SAH-optimal
+    4-wide collapse of Ylitie, Karras, Laine 2017 (their 8-wide dynamic program, for 4). Costs are
+    relative to the root's area, a wide node visit costs Ct = 1 and a triangle test Ci = cost_ratio:
+      C(n) = min(leaf: A(n) Ci N(n) if N(n) <= max_leaf, node: A(n) Ct + G4(n)), the cost of n as one
+             child slot of its parent (a wide leaf of all its triangles, or a wide node of its own);
+      Gs(n) = min over j of F(left, j) + F(right, s - j): n opened, its two children sharing s slots;
+      F(n, s) = min(C(n), Gs(n)) (F(n, 1) = C(n)): the cheapest way to cover n's subtree with at most
+             s children of the wide node above.
+    A wide leaf may merge a binary subtree: its slots are contiguous ([sub_first, + sub_n)), so the
+    triangles stay in leaf order. fcost[n][s - 1] = F(n, s); fsplit[n][s - 1] = +j when opening n is
+    cheaper for s slots, -j when not (j: the best share of the first child); leafwin[n] = 1 when C(n)
+    is the leaf. height: binary subtree height (for the stack bound, see sah_children)."""
+    ar = half_area(nodes[0].lo, nodes[0].hi)
+    inv_ar = float(1.0)
+    if ar > 0.0:
+        inv_ar = 1.0 / ar
+    for i in range(num_nodes):
+        nd = num_nodes - 1 - i
+        node = nodes[nd]
+        a = half_area(node.lo, node.hi) * inv_ar
+        if node.skip < 0:
+            cnt = -node.skip
+            sub_n[nd] = cnt
+            sub_first[nd] = node.first
+            height[nd] = 0
+            cl = a * cost_ratio * float(cnt)
+            fcost[nd] = wp.vec4(cl)
+            fsplit[nd] = wp.vec4i(0)
+            leafwin[nd] = 1
+        else:
+            l = nd + 1
+            r = node.first
+            n = sub_n[l] + sub_n[r]
+            sub_n[nd] = n
+            sub_first[nd] = wp.min(sub_first[l], sub_first[r])
+            height[nd] = 1 + wp.max(height[l], height[r])
+            fl = fcost[l]
+            fr = fcost[r]
+            g2 = fl[0] + fr[0]
+            g3 = fl[0] + fr[1]
+            j3 = int(1)
+            if fl[1] + fr[0] < g3:
+                g3 = fl[1] + fr[0]
+                j3 = 2
+            g4 = fl[0] + fr[2]
+            j4 = int(1)
+            if fl[1] + fr[1] < g4:
+                g4 = fl[1] + fr[1]
+                j4 = 2
+            if fl[2] + fr[0] < g4:
+                g4 = fl[2] + fr[0]
+                j4 = 3
+            cn = a + g4
+            cl = float(INF)
+            if n <= max_leaf:
+                cl = a * cost_ratio * float(n)
+            cc = wp.min(cn, cl)
+            leafwin[nd] = wp.where(cl <= cn, 1, 0)
+            fcost[nd] = wp.vec4(cc, wp.min(cc, g2), wp.min(cc, g3), wp.min(cc, g4))
+            fsplit[nd] = wp.vec4i(0, wp.where(g2 < cc, 1, -1), wp.where(g3 < cc, j3, -j3), wp.where(g4 < cc, j4, -j4))
+
+
+@wp.func
+def sah_roots(nodes: wp.array(dtype=BvhNode), fsplit: wp.array(dtype=wp.vec4i), b: int, s: int):
+    """The children (binary nodes, at most s) of the wide node made from binary node b: b opened into
+    s slots, following the cost program's choices down (a node is opened again while that is
+    cheaper for its share of the slots). Depth-first order, the first child first."""
+    roots = wp.vec4i(-1)
+    m = int(0)
+    st_n = wp.vec4i(0)
+    st_s = wp.vec4i(0)
+    j = wp.abs(fsplit[b][s - 1])
+    # right part pushed first: the first child's roots come first
+    st_n[0] = nodes[b].first
+    st_s[0] = s - j
+    st_n[1] = b + 1
+    st_s[1] = j
+    sp = int(2)
+    while sp > 0:
+        sp -= 1
+        c = st_n[sp]
+        t = st_s[sp]
+        jj = int(0)
+        if t > 1:
+            jj = fsplit[c][t - 1]
+        if jj <= 0:
+            roots[m] = c
+            m += 1
+        else:
+            st_n[sp] = nodes[c].first
+            st_s[sp] = t - jj
+            st_n[sp + 1] = c + 1
+            st_s[sp + 1] = jj
+            sp += 2
+    return roots, m
+
+
+@wp.func
+def sah_children(nodes: wp.array(dtype=BvhNode), fsplit: wp.array(dtype=wp.vec4i), height: wp.array(dtype=int),
+                 leafwin: wp.array(dtype=int), b: int, pend: int):
+    """sah_roots with the most slots (4, 3, 2) that keep the traversal stack bounded. pend entries
+    may lie on traverse_wide4's stack below this node; with m children each child has
+    pend + m - 1 below it. Invariant: every wide node made from binary node c with pend p has
+    p + height(c) <= WIDE_STACK_SIZE (true at the root: height <= max_depth <= 64). Two slots
+    (b's own children, pend + 1 + height(child) <= pend + height(b)) always keep it; more are
+    used only if every child that becomes a wide node keeps it and the stack holds the leaves'
+    pend + m - 1. So the stack never overflows. On the shared scenes the bound does not bind (the
+    trees are identical with a 96-entry bound; the largest need is 61, the 1M-triangle kitchen);
+    a long chain of small subtrees makes it bind (tests/test_bvh.py)."""
+    roots = wp.vec4i(-1)
+    m = int(0)
+    for i in range(3):
+        s = 4 - i
+        roots, m = sah_roots(nodes, fsplit, b, s)
+        ok = True
+        for k in range(4):
+            if k < m:
+                hk = height[roots[k]]
+                if leafwin[roots[k]] != 0:
+                    hk = 0
+                if pend + m - 1 + hk > WIDE_STACK_SIZE:
+                    ok = False
+        if ok:
+            break
+    return roots, m
+
+
+@wp.kernel
+def collapse4_sah_serial(nodes: wp.array(dtype=BvhNode), fsplit: wp.array(dtype=wp.vec4i),
+                         height: wp.array(dtype=int), leafwin: wp.array(dtype=int), sub_n: wp.array(dtype=int),
+                         sub_first: wp.array(dtype=int), leaf_bits: int, wnodes: wp.array(dtype=Bvh4Node),
+                         src: wp.array(dtype=int), pend: wp.array(dtype=int), wdepth: wp.array(dtype=int),
+                         stack: wp.array(dtype=int), info: wp.array(dtype=int)):
+    """One thread, top-down: the wide nodes chosen by collapse_costs. A wide node's interior children
+    are allocated together (adjacent records) when it is made, and made depth-first (the first
+    child next), so a subtree's nodes stay close. Child boxes are the binary nodes' boxes, copied:
+    the wide traversal tests exactly the boxes the binary one tests. A child whose best cost is a
+    leaf becomes a wide leaf of its whole binary subtree's slots. A root that is best as a leaf (a
+    small scene) gives a root node with that one leaf. pend[w]: the stack entries that may lie
+    below wide node w while it is current (see sah_children); wdepth: its depth.
+    info = (wide nodes, stack need = max(pend[w] + children - 1), depth, leaves, children total).
+    (One thread: a wide node is made once and touched once; ~0.1 s for a million triangles. The
+    CPU runs a launch on one thread anyway; a GPU would want one launch per level.)"""
+    inf = float(INF)
+    src[0] = 0
+    pend[0] = 0
+    wdepth[0] = 0
+    nw = int(1)
+    sp = int(1)
+    stack[0] = 0
+    need = int(0)
+    depth = int(0)
+    leaves = int(0)
+    total = int(0)
+    while sp > 0:
+        sp -= 1
+        w = stack[sp]
+        b = src[w]
+        ch = wp.vec4i(b, -1, -1, -1)
+        m = int(1)
+        if leafwin[b] == 0:
+            ch, m = sah_children(nodes, fsplit, height, leafwin, b, pend[w])
+        total += m
+        # children by decreasing surface area: a two-hit visit breaks a tie of entry t (e.g. two
+        # boxes around the origin, both entered at tmin) in this order, the larger box first (the
+        # likelier occluder, as emit_node orders the binary children)
+        for k in range(1, 4):
+            if k < m:
+                j = k
+                while j > 0 and half_area(nodes[ch[j - 1]].lo, nodes[ch[j - 1]].hi) < half_area(nodes[ch[j]].lo,
+                                                                                                 nodes[ch[j]].hi):
+                    tmp = ch[j - 1]
+                    ch[j - 1] = ch[j]
+                    ch[j] = tmp
+                    j -= 1
+        node = Bvh4Node()
+        lox = wp.vec4(inf)
+        loy = wp.vec4(inf)
+        loz = wp.vec4(inf)
+        hix = wp.vec4(-inf)
+        hiy = wp.vec4(-inf)
+        hiz = wp.vec4(-inf)
+        ref = wp.vec4i(-1)
+        count = wp.vec4i(-1)
+        first_new = nw
+        for k in range(4):
+            if k < m:
+                c = ch[k]
+                nc = nodes[c]
+                lox[k] = nc.lo[0]
+                loy[k] = nc.lo[1]
+                loz[k] = nc.lo[2]
+                hix[k] = nc.hi[0]
+                hiy[k] = nc.hi[1]
+                hiz[k] = nc.hi[2]
+                if leafwin[c] != 0:
+                    ref[k] = leaf_ref(sub_first[c], sub_n[c], leaf_bits)
+                    count[k] = sub_n[c]
+                    leaves += 1
+                else:
+                    cw = nw
+                    nw += 1
+                    src[cw] = c
+                    pend[cw] = pend[w] + m - 1
+                    wdepth[cw] = wdepth[w] + 1
+                    depth = wp.max(depth, wdepth[cw])
+                    ref[k] = cw
+                    count[k] = 0
+        need = wp.max(need, pend[w] + m - 1)
+        for i in range(nw - first_new):
+            stack[sp] = nw - 1 - i
+            sp += 1
+        node.lo_x = lox
+        node.lo_y = loy
+        node.lo_z = loz
+        node.hi_x = hix
+        node.hi_y = hiy
+        node.hi_z = hiz
+        node.ref = ref
+        node.count = count
+        wnodes[w] = node
+    info[0] = nw
+    info[1] = need
+    info[2] = depth
+    info[3] = leaves
+    info[4] = total
+
+
+@wp.kernel
+def root_abs_max(nodes: wp.array(dtype=BvhNode), out: wp.array(dtype=float)):
+    out[0] = box_abs_max(nodes[0].lo, nodes[0].hi)
+
+
+@wp.kernel
+def copy_wnodes(src: wp.array(dtype=Bvh4Node), dst: wp.array(dtype=Bvh4Node)):
+    i = wp.tid()
+    dst[i] = src[i]
+
+
 # ---------------------------------------------------------------- traversals
 
 
@@ -1037,6 +1332,8 @@ def traverse_ordered(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: 
     start beyond the best hit are dropped. One push per level: depth <= STACK_SIZE suffices."""
     best = empty_hit()
     best.t = tmax
+    if h.num_nodes == 0:  # a build without the binary nodes (only wide traversals selected)
+        return finish(h, best)
     root = h.nodes[0]
     best.cost += 1
     rb = ray_box(ray, root.lo, root.hi, tmin, tmax)
@@ -1095,6 +1392,8 @@ def traverse_heap(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int
     entry is beyond it. A child that does not fit the full heap is walked stacklessly at once."""
     best = empty_hit()
     best.t = tmax
+    if h.num_nodes == 0:  # a build without the binary nodes (only wide traversals selected)
+        return finish(h, best)
     root = h.nodes[0]
     best.cost += 1
     rb = ray_box(ray, root.lo, root.hi, tmin, tmax)
@@ -1166,10 +1465,199 @@ def traverse_heap(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int
 
 
 @wp.func
+def slab4(lo: wp.vec4, hi: wp.vec4, o_lo: float, o_hi: float, inv: float, t0: wp.vec4, t1: wp.vec4):
+    """One axis of ray_box for four boxes at once (lane k: child k); ray_box4 explains why every
+    lane gets the bits ray_box gets for that box. t1 is kept without SLAB_PAD (see ray_box4)."""
+    n0 = t0
+    n1 = t1
+    if inv >= 0.0:
+        for k in range(4):
+            near = (lo[k] - o_lo) * inv
+            far = (hi[k] - o_hi) * inv
+            n0[k] = wp.where(near > n0[k], near, n0[k])
+            n1[k] = wp.where(far < n1[k], far, n1[k])
+    else:
+        for k in range(4):
+            near = (hi[k] - o_hi) * inv
+            far = (lo[k] - o_lo) * inv
+            n0[k] = wp.where(near > n0[k], near, n0[k])
+            n1[k] = wp.where(far < n1[k], far, n1[k])
+    return n0, n1
+
+
+@wp.func
+def ray_box4(ray: Ray, node: Bvh4Node, tmin: float, tmax: float):
+    """ray_box for the four child boxes of a wide node: (t0, t1) per lane, a hit where t0 <= t1,
+    each lane bit for bit what ray_box returns for that box (a miss may differ: ray_box returns one
+    canonical empty interval). Same precondition (valid ray, 0 <= tmin <= tmax).
+
+    Why the values are identical:
+    - ray_box computes ta = (lo - o_lo) * inv, tb = (hi - o_hi) * inv per axis and swaps them when
+      ta > tb. For a box (lo <= hi; o_lo >= o_hi) that happens exactly when inv < 0: inv is finite
+      or +inf (slab_inv), never -inf or NaN, and rounding is monotone, so ta <= tb for inv >= 0
+      (0 * inf = NaN only where the exact difference is 0, and then the other one is NaN or on the
+      right side, never reordered) and ta >= tb for inv < 0 (equal values: swapped or not, the
+      same). So near and far are chosen by the sign of inv, once per ray and axis (a branch every
+      node of a ray takes the same way), not by a compare per box.
+    - ray_box starts t1 at tmax * SLAB_PAD and keeps min(t1, far * SLAB_PAD) by "if far' < t1"
+      (NaN ignored). Multiplying by SLAB_PAD > 1 is monotone (rounded or not), so the minimum of
+      the padded values is the padded minimum: t1 = min(tmax, far_x, far_y, far_z) * SLAB_PAD,
+      one multiply per lane instead of four.
+    - t0 = max(tmin, near_x, near_y, near_z) by the same compares as ray_box's.
+    An inverted box (lo = +inf, hi = -inf: an unused slot) gives near = +inf, far = -inf whatever
+    the sign of inv: always a miss."""
+    t0 = wp.vec4(tmin)
+    t1 = wp.vec4(tmax)
+    x0, x1 = slab4(node.lo_x, node.hi_x, ray.o_lo[0], ray.o_hi[0], ray.inv_box[0], t0, t1)
+    y0, y1 = slab4(node.lo_y, node.hi_y, ray.o_lo[1], ray.o_hi[1], ray.inv_box[1], x0, x1)
+    z0, z1 = slab4(node.lo_z, node.hi_z, ray.o_lo[2], ray.o_hi[2], ray.inv_box[2], y0, y1)
+    return z0, z1 * SLAB_PAD
+
+
+# A cache prefetch hint: the one native snippet of the traversal (Warp has no prefetch builtin). It
+# changes no value, only when memory is read; it is a no-op in CUDA code (GPU threads hide latency
+# by numbers instead).
+PREFETCH_SNIPPET = """
+#if !defined(__CUDA_ARCH__)
+    const char* p_ = (const char*)wp::address(arr, i);
+    __builtin_prefetch(p_);
+    __builtin_prefetch(p_ + 64);
+#endif
+"""
+
+
+@wp.func_native(PREFETCH_SNIPPET)
+def prefetch_wnode(arr: wp.array(dtype=Bvh4Node), i: int):
+    """A hint that node i will be read soon (two cache lines); nothing on CUDA."""
+    ...
+
+
+@wp.func_native(PREFETCH_SNIPPET)
+def prefetch_vec3(arr: wp.array(dtype=wp.vec3), i: int):
+    """A hint that arr[i] and the next 64 bytes will be read soon; nothing on CUDA."""
+    ...
+
+
+@wp.func
+def prefetch_child(h: BvhHandle, ref: int):
+    """Prefetch what visiting child reference ref reads first: the wide node, or the leaf's first
+    triangles (an unused slot, ref -1, names slot 0: a valid address)."""
+    if ref >= 0:
+        prefetch_wnode(h.wnodes, ref)
+    else:
+        prefetch_vec3(h.tris.data, 3 * ((-1 - ref) >> h.leaf_bits))
+
+
+@wp.func
+def order2(ka: float, ra: int, kb: float, rb: int):
+    """Compare-exchange for a descending sort: (larger key, its ref, smaller key, its ref), by
+    selects rather than branches (the order of box entries is not predictable)."""
+    c = ka < kb
+    return wp.where(c, kb, ka), wp.where(c, rb, ra), wp.where(c, ka, kb), wp.where(c, ra, rb)
+
+
+@wp.func
+def traverse_wide4(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
+    """4-wide, near to far. The root box first (a ray that misses the scene costs one slab test),
+    then from the root node: the four child boxes are tested at once (ray_box4), the hit children
+    are ordered by entry t, the nearest is visited next and the others are pushed with their entry
+    t, the farthest deepest; a popped entry that starts beyond the best hit is dropped, as in
+    traverse_ordered. A stack entry is a child reference (Bvh4Node.ref: a wide node, or a leaf's
+    slots). The order costs only what the hits need: one hit is the next node by selects, two
+    take one compare and one push, three or four a 5-exchange sorting network (missed lanes keyed
+    -inf sort last) and three unconditional stack writes (sp advances by hits - 1; the stack has 3
+    spare entries for them): no branch on the entry order, which is not predictable. The
+    common one-hit visit skipping the network and the stack was worth +20%, the two-hit path a few
+    % more (measured). Any-hit visits in the same order (measured faster than the stored,
+    larger-box-first order and than leaves first). cost counts wide nodes visited (4 box tests
+    each), tests the triangles. A build without wide nodes (binary traversals only) gives misses."""
+    best = empty_hit()
+    best.t = tmax
+    if h.num_wnodes == 0:
+        return finish(h, best)
+    root_t = ray_box(ray, h.root_lo, h.root_hi, tmin, tmax)
+    if not (root_t[0] <= root_t[1]):
+        return finish(h, best)
+    st_r = WStackI()
+    st_t = WStackF()
+    sp = int(0)
+    cur = int(0)
+    mask = (1 << h.leaf_bits) - 1
+    ninf = float(-INF)
+    while True:
+        if cur < 0:
+            v = -1 - cur
+            first = v >> h.leaf_bits
+            for j in range(first, first + (v & mask) + 1):
+                best = test_prim(h.tris, ray, j, tmin, best)
+                if any_hit != 0 and best.prim >= 0:
+                    return finish(h, best)
+        else:
+            node = h.wnodes[cur]
+            best.cost += 1
+            # all four children (hit or not) are asked for now, so that their cache misses overlap
+            # this node's box tests (one CPU thread otherwise waits for each miss in turn): +7% closest,
+            # +12% shadow rays, measured
+            for k in range(4):
+                prefetch_child(h, node.ref[k])
+            t0, t1 = ray_box4(ray, node, tmin, best.t)
+            h0 = t0[0] <= t1[0]
+            h1 = t0[1] <= t1[1]
+            h2 = t0[2] <= t1[2]
+            h3 = t0[3] <= t1[3]
+            nh = wp.where(h0, 1, 0) + wp.where(h1, 1, 0) + wp.where(h2, 1, 0) + wp.where(h3, 1, 0)
+            if nh == 1:
+                cur = wp.where(h0, node.ref[0], wp.where(h1, node.ref[1], wp.where(h2, node.ref[2], node.ref[3])))
+                continue
+            if nh == 2:
+                # the first hit lane is one of 0..2, the last one of 1..3
+                ra = wp.where(h0, node.ref[0], wp.where(h1, node.ref[1], node.ref[2]))
+                ta = wp.where(h0, t0[0], wp.where(h1, t0[1], t0[2]))
+                rb = wp.where(h3, node.ref[3], wp.where(h2, node.ref[2], node.ref[1]))
+                tb = wp.where(h3, t0[3], wp.where(h2, t0[2], t0[1]))
+                near_a = ta <= tb
+                st_r[sp] = wp.where(near_a, rb, ra)
+                st_t[sp] = wp.where(near_a, tb, ta)
+                sp += 1
+                cur = wp.where(near_a, ra, rb)
+                continue
+            if nh > 2:
+                a0, r0, a1, r1 = order2(wp.where(h0, t0[0], ninf), node.ref[0], wp.where(h1, t0[1], ninf),
+                                        node.ref[1])
+                a2, r2, a3, r3 = order2(wp.where(h2, t0[2], ninf), node.ref[2], wp.where(h3, t0[3], ninf),
+                                        node.ref[3])
+                a0, r0, a2, r2 = order2(a0, r0, a2, r2)
+                a1, r1, a3, r3 = order2(a1, r1, a3, r3)
+                a1, r1, a2, r2 = order2(a1, r1, a2, r2)
+                # descending: a0 >= a1 >= a2 >= a3, the nearest hit at nh - 1 (2 or 3)
+                st_r[sp] = r0
+                st_t[sp] = a0
+                st_r[sp + 1] = r1
+                st_t[sp + 1] = a1
+                st_r[sp + 2] = r2
+                st_t[sp + 2] = a2
+                sp += nh - 1
+                cur = wp.where(nh == 3, r2, r3)
+                continue
+        found = int(0)
+        while sp > 0:
+            sp -= 1
+            # the entry t is rounded: compare as ray_box does. Any-hit returns at its first hit, so
+            # there best.t is still tmax, and every pushed entry passed ray_box with t0 <= tmax * SLAB_PAD
+            if any_hit != 0 or st_t[sp] <= best.t * SLAB_PAD:
+                cur = st_r[sp]
+                found = 1
+                break
+        if found == 0:
+            break
+    return finish(h, best)
+
+
+@wp.func
 def bvh_ray(h: BvhHandle, o: wp.vec3, d: wp.vec3) -> Ray:
-    """The query ray, its box slack sized for this scene's coordinates."""
-    root = h.nodes[0]
-    return with_box_slack(make_ray(o, d), box_abs_max(root.lo, root.hi))
+    """The query ray, its box slack sized for this scene's coordinates (h.abs_max: the root box's
+    largest |coordinate|, box_abs_max of it, stored at the build)."""
+    return with_box_slack(make_ray(o, d), h.abs_max)
 
 
 @wp.func
@@ -1220,16 +1708,33 @@ def bvh_any_hit_heap(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: fl
     return traverse_heap(h, ray, tmin, tmax, 1)
 
 
+@wp.func
+def bvh_closest_hit_wide4(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    ray = bvh_ray(h, o, d)
+    if not (ray_valid(ray) and tmin <= tmax):
+        return empty_hit()
+    return traverse_wide4(h, ray, tmin, tmax, 0)
+
+
+@wp.func
+def bvh_any_hit_wide4(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    ray = bvh_ray(h, o, d)
+    if not (ray_valid(ray) and tmin <= tmax):
+        return empty_hit()
+    return traverse_wide4(h, ray, tmin, tmax, 1)
+
+
 # The defaults: the fastest variant per query type, measured single-thread against warp_mesh on the
-# shared scenes (ordered is ahead for closest hits, the stackless walk for any hits). Each is one
-# traversal inlined; a runtime switch between variants cost ~10% (larger kernel code).
+# shared scenes (the 4-wide traversal for closest and any hits; see warp_accel/bvh.py AUTO_*). Each is
+# one traversal inlined; a runtime switch between variants cost ~10% (larger kernel code). They need
+# a build that keeps the wide nodes (the default does).
 @wp.func
 def bvh_closest_hit(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    """Closest hit in [tmin, tmax): the ordered traversal."""
-    return bvh_closest_hit_ordered(h, o, d, tmin, tmax)
+    """Closest hit in [tmin, tmax): the 4-wide traversal."""
+    return bvh_closest_hit_wide4(h, o, d, tmin, tmax)
 
 
 @wp.func
 def bvh_any_hit(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    """Any hit in [tmin, tmax) (occlusion): the stackless skip-pointer walk."""
-    return bvh_any_hit_stackless(h, o, d, tmin, tmax)
+    """Any hit in [tmin, tmax) (occlusion): the 4-wide traversal."""
+    return bvh_any_hit_wide4(h, o, d, tmin, tmax)

@@ -1,5 +1,6 @@
 """bvh: bounding volume hierarchy built level by level in kernels (median, binned SAH, sweep SAH),
-stored depth-first with skip indices; stackless, ordered-stack and closest-first-heap traversals."""
+stored depth-first with skip indices; stackless, ordered-stack and closest-first-heap traversals of
+the binary tree, and a 4-wide tree collapsed from it by the SAH (the default traversal)."""
 
 import math
 import time
@@ -17,12 +18,16 @@ TRAVERSALS = {
     "stackless": (K.bvh_closest_hit_stackless, K.bvh_any_hit_stackless),
     "ordered": (K.bvh_closest_hit_ordered, K.bvh_any_hit_ordered),
     "heap": (K.bvh_closest_hit_heap, K.bvh_any_hit_heap),
+    "wide4": (K.bvh_closest_hit_wide4, K.bvh_any_hit_wide4),
 }
+WIDE_TRAVERSALS = ("wide4",)  # these need the 4-wide nodes; the others the binary ones
 # "auto": the fastest per query type (what bvh_closest_hit / bvh_any_hit are), measured
-# single-thread against warp_mesh on the shared scenes
-AUTO_CLOSEST = "ordered"
-AUTO_ANY = "stackless"
+# single-thread against warp_mesh on the shared scenes, several views each: wide4 for both
+# (closest and shadow rays faster than every binary traversal on every scene and view measured)
+AUTO_CLOSEST = "wide4"
+AUTO_ANY = "wide4"
 NODE_BYTES = 32
+WIDE_NODE_BYTES = 128
 
 
 def _is_int(x):
@@ -45,7 +50,9 @@ class BvhAccel(Accel):
             "builder": "binned_sah",
             "traversal": "auto",  # closest and any-hit; or set any_traversal separately
             "any_traversal": None,  # None: as traversal
-            "cost_ratio": 1.0,  # intersection : traversal cost (Ci = Ct; 0.5 builds faster, traces tiny scenes slower)
+            # intersection : traversal cost, for the binary split decisions (Ct: a binary node) and for
+            # the 4-wide collapse (Ct: a wide node visit, ~ one watertight triangle test here, measured)
+            "cost_ratio": 1.0,
             "max_leaf_size": 8,
             "bins": 16,  # per axis, binned_sah (and sweep_sah below sweep_levels)
             "sweep_levels": 64,  # sweep_sah: levels that use the exact sweep, deeper ones use bins
@@ -88,6 +95,9 @@ class BvhAccel(Accel):
             raise ValueError(f"bvh: the build needs about {need} bytes > max_memory_bytes={mem}")
         # balanced halving must reach max_leaf_size within max_depth
         n = self.scene.num_triangles
+        if self.keeps_wide() and (max(1, n) - 1) >> (31 - self.leaf_bits()) > 0:
+            raise ValueError(f"bvh: {n} triangles with max_leaf_size={self.param('max_leaf_size')} do not fit "
+                             f"the 4-wide leaf references (31 bits of first slot and count); lower max_leaf_size")
         need = max(0, math.ceil(math.log2(max(1, -(-n // self.param("max_leaf_size"))))))
         if need > self.param("max_depth"):
             raise ValueError(f"bvh: {n} triangles need depth {need} with max_leaf_size="
@@ -102,10 +112,35 @@ class BvhAccel(Accel):
         return out
 
     def planes(self):
-        """Node box faces (lower and upper, every node), as stored."""
-        nodes = self.arrays["nodes"].numpy()
-        return [np.unique(np.concatenate([nodes["lo"][:, k], nodes["hi"][:, k]])).astype(np.float32)
-                for k in range(3)]
+        """Node box faces (lower and upper, every node of every kept tree, and the root box the wide
+        traversal tests first), as stored."""
+        out = [[np.float32([self.handle.root_lo[k], self.handle.root_hi[k]])] for k in range(3)]
+        if "nodes" in self.arrays:
+            nodes = self.arrays["nodes"].numpy()
+            for k in range(3):
+                out[k] += [nodes["lo"][:, k], nodes["hi"][:, k]]
+        if "wide_nodes" in self.arrays:
+            w = self.arrays["wide_nodes"].numpy()
+            used = w["count"] >= 0
+            for k, c in enumerate("xyz"):
+                out[k] += [w["lo_" + c][used], w["hi_" + c][used]]
+        return [np.unique(np.concatenate(p)).astype(np.float32) for p in out]
+
+    def _selected(self):
+        """(closest-hit traversal, any-hit traversal) as chosen, "auto" resolved."""
+        return self._traversal("traversal", AUTO_CLOSEST), self._traversal("any_traversal", AUTO_ANY)
+
+    def leaf_bits(self):
+        """Bits of a wide leaf reference that hold count - 1 (Bvh4Node.ref)."""
+        return max(0, (self.param("max_leaf_size") - 1).bit_length())
+
+    def keeps_binary(self):
+        """Whether the build keeps the binary nodes (a binary traversal is selected)."""
+        return any(t not in WIDE_TRAVERSALS for t in self._selected())
+
+    def keeps_wide(self):
+        """Whether the build makes and keeps the 4-wide nodes (wide4 is selected)."""
+        return any(t in WIDE_TRAVERSALS for t in self._selected())
 
     def build_bytes_estimate(self) -> int:
         """Upper bound of the build's peak memory, from the array sizes _build allocates."""
@@ -118,6 +153,8 @@ class BvhAccel(Accel):
                    + 4 + 12 + 60 + 16 + 8 + 8 * slices  # side, sweep areas, per-level scratch
                    + (16 if lists == 3 else 0)  # sort keys and values
                    + 2 * NODE_BYTES + 4 + 36 + 8)  # the kept nodes, order, triangles; sizes, dfs
+        if self.keeps_wide():
+            per_tri += 2 * WIDE_NODE_BYTES + 16 + 2 * 52  # wide nodes (<= interior binary nodes) and a copy; scratch
         return per_tri * n
 
     def _modules(self):
@@ -355,12 +392,52 @@ class BvhAccel(Accel):
         self.arrays["triangles"] = tris.data
         self.arrays["nodes"] = nodes
         self.arrays["prim_idx"] = order
+        abs_max = wp.empty(1, dtype=float, device=dev)
+        launch("reorder", K.root_abs_max, 1, [nodes, abs_max])
+
+        # --- the 4-wide tree, collapsed from the binary one by the SAH (bottom-up costs, then the
+        # nodes top-down; one thread each: every binary node is touched once)
+        wide_info = None
+        wnodes = wp.empty(0, dtype=K.Bvh4Node, device=dev)
+        if self.keeps_wide():
+            cap = max(1, (num_nodes + 1) // 2)  # <= the binary interior nodes, or 1 (a one-leaf tree)
+            leaf_bits = self.leaf_bits()
+            height = wp.empty(num_nodes, dtype=int, device=dev)
+            wtmp = wp.empty(cap, dtype=K.Bvh4Node, device=dev)
+            scratch = [wp.empty(cap, dtype=int, device=dev) for _ in range(4)]
+            info = wp.zeros(5, dtype=int, device=dev)
+            sub_n = wp.empty(num_nodes, dtype=int, device=dev)
+            sub_first = wp.empty(num_nodes, dtype=int, device=dev)
+            fcost = wp.empty(num_nodes, dtype=wp.vec4, device=dev)
+            fsplit = wp.empty(num_nodes, dtype=wp.vec4i, device=dev)
+            leafwin = wp.empty(num_nodes, dtype=int, device=dev)
+            launch("collapse", K.collapse_costs, 1, [num_nodes, nodes, ratio, max_leaf, sub_n, sub_first, height,
+                                                     fcost, fsplit, leafwin])
+            wide_sah = float(fcost[0:1].numpy()[0][0])
+            launch("collapse", K.collapse4_sah_serial, 1, [nodes, fsplit, height, leafwin, sub_n, sub_first,
+                                                           leaf_bits, wtmp] + scratch + [info])
+            del sub_n, sub_first, fcost, fsplit, leafwin
+            wide_info = [int(x) for x in info.numpy()]
+            if wide_info[1] > int(K.WIDE_STACK_SIZE):
+                raise ValueError(f"bvh: the wide traversal needs {wide_info[1]} stack entries > "
+                                 f"{int(K.WIDE_STACK_SIZE)} (builder bug)")
+            wnodes = wp.empty(wide_info[0], dtype=K.Bvh4Node, device=dev)
+            launch("collapse", K.copy_wnodes, wide_info[0], [wtmp, wnodes])
+            del wtmp, scratch, height
+            self.arrays["wide_nodes"] = wnodes
 
         h = K.BvhHandle()
         h.tris = tris
         h.nodes = nodes
         h.prim_idx = order
         h.num_nodes = num_nodes
+        h.wnodes = wnodes
+        h.num_wnodes = wnodes.shape[0]
+        h.leaf_bits = leaf_bits if wide_info is not None else 0
+        h.abs_max = float(abs_max.numpy()[0])
+        root = nodes[0:1].numpy()[0]
+        h.root_lo = wp.vec3(*[float(x) for x in root["lo"]])
+        h.root_hi = wp.vec3(*[float(x) for x in root["hi"]])
         self.handle = h
         self.num_nodes = num_nodes
         wp.synchronize_device(dev)
@@ -391,3 +468,21 @@ class BvhAccel(Accel):
             "build_passes_seconds": passes_total,
             "node_bytes": NODE_BYTES,
         })
+        if wide_info is not None:
+            self.stats.update({
+                "wide_nodes": wide_info[0],
+                "wide_depth": wide_info[2],
+                "wide_leaves": wide_info[3],
+                "wide_mean_children": wide_info[4] / max(1, wide_info[0]),
+                "wide_stack_need": wide_info[1],
+                "wide_sah_cost": wide_sah,
+                "wide_node_bytes": WIDE_NODE_BYTES,
+            })
+        if not self.keeps_binary():
+            # only wide traversals selected: the binary nodes were a build step, not kept
+            del self.arrays["nodes"]
+            h.nodes = wp.empty(0, dtype=K.BvhNode, device=dev)
+            h.num_nodes = 0
+            self.stats["binary_nodes_kept"] = False
+        else:
+            self.stats["binary_nodes_kept"] = True

@@ -8,17 +8,32 @@ are two views of the same memory):
   word1  inner: index of the child below the plane; the child above is the next node
          leaf:  offset of the leaf's first primitive in ``prims``
 The build quantises each split (low bits replaced by the axis) before it classifies triangles, so
-the tree is exact for the plane it stores. ``prims`` index the triangles in Morton order;
-``tri_ids`` maps a hit back to the scene's triangle index.
+the tree is exact for the plane it stores (a split at 0 becomes a denormal, 1.4e-45 on y; the
+traversal never relies on the sign of a rounded or underflowed plane distance). ``prims`` index
+the triangles in Morton order; ``tri_ids`` maps a hit back to the scene's triangle index.
+
+Traversal is conservative with respect to rounding ("fat planes"): each split plane is widened by a
+per-ray spatial pad ``delta = PAD_REL * (max |scene coordinate| + max |origin|)`` that bounds the
+rounding of the plane distance ``(s - o) * inv_d``, of the interval arithmetic, and the float32
+triangle test's own perturbation of the vertices relative to the origin. The child the ray comes
+from (by the sign of its direction) gets ``[t_near, ts + pad]``, the other ``[ts - pad, t_far]``
+with ``pad = delta * |inv_d|``; both are visited where they overlap. So a ray lying in a plane, an
+origin on a plane (also at a denormal split 0), a hit one ulp before ``tmax`` and a small object
+seen from very far all reach every leaf whose triangles the triangle test can hit; a hit is final
+only when it lies before the start of every pending interval. Near and far are still decided by the
+origin's side, never by the sign of a rounded ``ts``. Reciprocals are capped (plane_recips) so that
+``ts`` and the pad stay finite in scenes of magnitude up to ~1e31.
 """
 
 import warp as wp
 
 from .geometry import (
+    BIG_INV,
     INF,
     Hit,
     Ray,
     Triangles,
+    direction_scale,
     empty_hit,
     make_ray,
     ray_box,
@@ -38,7 +53,18 @@ SMALL_NODE = wp.constant(12)
 # Bound-event candidates are moved this far off the triangle (relative to the node extent), so the
 # triangle that defines the plane lands on one side only instead of touching it.
 EVENT_MARGIN = wp.constant(1.0e-5)
-MAX_STEPS = wp.constant(1 << 20)
+# A safety cap only: the stack traversal visits a node at most once, restart at most (leaves x depth)
+# nodes; a small object seen from very far (every fat plane overlapping) may visit the whole tree.
+MAX_STEPS = wp.constant(1 << 28)
+# Spatial pad of the split planes in traversal, relative to max |scene coordinate| + max |origin|
+# (2^-19 = 32 float32 half-ulps): it covers the rounding of (s - o) * inv_d (3 u), of t +- pad (2 u),
+# the root box entry (3 u) and the watertight test's vertex perturbation (a = v - o and the shear:
+# about 6 u of max |v - o|), with a margin of 2. For origins inside the scene that is ~4e-6 of its
+# magnitude (rarely one extra node); from very far it grows with the distance, as the float32 triangle
+# test's own uncertainty does (u = 2^-24).
+PAD_REL = wp.constant(1.0 / 524288.0)
+PAD_ABS = wp.constant(1.0e-30)
+RECIP_CAP_DELTA = wp.constant(2.0**81)  # |inv_d| <= 2^81 / delta in traversal, see plane_recips
 
 
 # ---------------------------------------------------------------- node accessors (one place)
@@ -87,7 +113,8 @@ class KdTree:
     tri_ids: wp.array(dtype=int)  # Morton-order index -> scene triangle index
     lo: wp.vec3  # root box
     hi: wp.vec3
-    traversal: int  # 0 = near/far stack, 1 = kd-restart with push-down
+    mag: float  # max |coordinate| of the root box (scale of the traversal pad)
+    traversal: int  # 0 = near/far stack, 1 = kd-restart (restart trail) with push-down
 
 
 # ---------------------------------------------------------------- build kernels
@@ -295,12 +322,14 @@ def event_margin(ext: float, lo: float, hi: float) -> float:
 
 @wp.func
 def sah_cost(ext: wp.vec3, k: int, left: float, inv_area: float, nl: int, nr: int, c_isect: float, empty_bonus: float,
-             c_leaf: float):
-    """1 (this inner node) + each child's hit probability x (leaf visit + its triangle tests)."""
-    el = ext
-    el[k] = left
-    er = ext
-    er[k] = ext[k] - left
+             c_leaf: float, scale: float):
+    """1 (this inner node) + each child's hit probability x (leaf visit + its triangle tests).
+    Areas are taken of the extents times scale (a power of two: exact) so that they neither
+    overflow nor underflow for scenes of magnitude 1e20 or 1e-20; inv_area is of the scaled extent."""
+    el = ext * scale
+    el[k] = left * scale
+    er = ext * scale
+    er[k] = (ext[k] - left) * scale
     pl = box_area(el) * inv_area
     pr = box_area(er) * inv_area
     cost = 1.0 + pl * (c_leaf + c_isect * float(nl)) + pr * (c_leaf + c_isect * float(nr))
@@ -332,13 +361,14 @@ def choose_split(
     min_volume: float,
     vol_eps: float,
     min_width: float,
+    scale: float,
     axis_out: wp.array(dtype=int),
     words_f: wp.array(dtype=float),
 ):
     """Leaf or split: empty-space cut first, else the best SAH candidate; either only if it beats the
     leaf cost (the cut-off too: no thin empty slabs split off around a few triangles).
-    No child is thinner than min_width: a slab that a ray crosses in less than a rounding step of t
-    would be skipped by kd-restart (the plane's t equals t_near)."""
+    No child is thinner than min_width (a heuristic: a slab thinner than the traversal's rounding
+    pad is always visited with its neighbour, so it would only add a node to every path)."""
     i = wp.tid()
     axis_out[i] = -1
     words_f[2 * i] = 0.0
@@ -348,7 +378,9 @@ def choose_split(
     lo = nd_lo[i]
     hi = nd_hi[i]
     ext = hi - lo
-    vol = wp.max(ext[0], vol_eps) * wp.max(ext[1], vol_eps) * wp.max(ext[2], vol_eps)
+    # min_volume and vol_eps come scaled (exact powers of two), as do the extents here
+    es = ext * scale
+    vol = wp.max(es[0], vol_eps) * wp.max(es[1], vol_eps) * wp.max(es[2], vol_eps)
     if vol <= min_volume:
         return  # small-volume stop
     # empty-space cut-off: split off the largest empty slab if it is at least empty_cut of the extent
@@ -372,7 +404,7 @@ def choose_split(
                 best_frac = fr
                 best_axis = k
                 best_split = s
-    area = box_area(ext)
+    area = box_area(es)
     if not (area > 0.0):
         return
     inv_area = 1.0 / area
@@ -382,7 +414,8 @@ def choose_split(
         nl_cut = c
         if best_split < tl[best_axis]:
             nl_cut = 0  # the empty slab is below the plane
-        cut = sah_cost(ext, best_axis, best_split - lo[best_axis], inv_area, nl_cut, c - nl_cut, c_isect, 0.0, c_leaf)
+        cut = sah_cost(ext, best_axis, best_split - lo[best_axis], inv_area, nl_cut, c - nl_cut, c_isect, 0.0, c_leaf,
+                       scale)
         if cut < best_cost:
             axis_out[i] = best_axis
             words_f[2 * i] = best_split
@@ -398,7 +431,7 @@ def choose_split(
                     nl += bins[base + (k * nb + j - 1) * 2]
                     below_max += bins[base + (k * nb + j - 1) * 2 + 1]
                     left = ext[k] * float(j) / float(nb)
-                    cost = sah_cost(ext, k, left, inv_area, nl, c - below_max, c_isect, empty_bonus, c_leaf)
+                    cost = sah_cost(ext, k, left, inv_area, nl, c - below_max, c_isect, empty_bonus, c_leaf, scale)
                     if cost < best_cost and left > min_width and ext[k] - left > min_width:
                         best_cost = cost
                         best_axis = k
@@ -421,7 +454,7 @@ def choose_split(
                                 nl += 1
                             if ref_hi[q][k] >= s:
                                 nr += 1
-                        cost = sah_cost(ext, k, s - lo[k], inv_area, nl, nr, c_isect, empty_bonus, c_leaf)
+                        cost = sah_cost(ext, k, s - lo[k], inv_area, nl, nr, c_isect, empty_bonus, c_leaf, scale)
                         if cost < best_cost:
                             best_cost = cost
                             best_axis = k
@@ -679,23 +712,66 @@ def test_leaf(h: KdTree, ray: Ray, w0: int, w1: int, tmin: float, best: Hit, any
 
 
 @wp.func
-def below_first(ray: Ray, axis: int, split: float) -> bool:
-    """Does the ray start on the side below the plane? On the plane, the sign of inv_d decides
-    (-0.0 maps to +BIG_INV: the ray counts as moving up)."""
-    o = ray.o[axis]
-    return o < split or (o == split and ray.inv_d[axis] < 0.0)
+def ray_delta(h: KdTree, ray: Ray) -> float:
+    """Spatial pad of every split plane (and of the root box) for this ray, see PAD_REL."""
+    m = wp.max(wp.max(wp.abs(ray.o[0]), wp.abs(ray.o[1])), wp.abs(ray.o[2]))
+    return PAD_REL * (h.mag + m) + PAD_ABS
+
+
+@wp.func
+def root_interval(h: KdTree, ray: Ray, delta: float, tmin: float, tmax: float):
+    """Ray interval in the root box widened by delta (the slab test's rounding and the triangle
+    test's perturbation near the box faces)."""
+    dv = wp.vec3(delta, delta, delta)
+    return ray_box(ray, h.lo - dv, h.hi + dv, tmin, tmax)
+
+
+@wp.func
+def plane_recips(ray: Ray, delta: float):
+    """(inv, pad): the reciprocals the traversal uses and delta in units of t per axis. A zero
+    component has the finite reciprocal BIG_INV (1e30), so a ray within delta of a plane parallel to
+    it gets [t_near, t_far] in both children, one farther away only its own side. The magnitude is
+    capped at 2^81 / delta (components below (|scene| + |o|) * 2^-100 of max |d| then count as
+    parallel: over the whole interval such a ray moves far less than delta): (s - o) * inv and delta * inv stay finite
+    (else inf - inf = NaN sent every ray in huge scenes into both children). Precondition: max |d|
+    in [1, 2) (kdtree_query scales)."""
+    cap = BIG_INV
+    if delta * BIG_INV > RECIP_CAP_DELTA:
+        # at least 2^24: a capped component must stay negligible (it moves <= 2 (|scene| + |o|) / cap
+        # over the interval, delta is 2^-19 of that); past |scene| ~ 1e31 float32 overflows anyway
+        cap = wp.max(RECIP_CAP_DELTA / delta, 16777216.0)
+    inv = ray.inv_d
+    pad = wp.vec3(0.0, 0.0, 0.0)
+    for k in range(3):
+        a = wp.abs(inv[k])
+        if a > cap:
+            a = cap
+            inv[k] = wp.where(inv[k] < 0.0, -cap, cap)
+        pad[k] = delta * a
+    return inv, pad
 
 
 @wp.func
 def kdtree_stack(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
-    """Near/far traversal with a fixed stack (pbrt). A hit found in a leaf ends the search once it
-    lies inside that leaf's interval (t <= t_far); a hit beyond is kept but the search goes on.
-    Arrays and the ray's origin / reciprocal are hoisted out of the loop (one copy per ray). An empty
-    leaf on either side of a crossed plane is skipped instead of visited (or pushed and popped)."""
+    """Near/far traversal with a fixed stack (pbrt) over fat planes (see the module docstring).
+    The child the ray comes from gets [t_near, ts + pad], the other [ts - pad, t_far]; an empty
+    interval is skipped, so is an empty leaf. Near (the origin's side; on the plane the sign of
+    inv_d decides, -0.0 maps to +BIG_INV) is tested first: for coherent origins that branch is
+    predictable (deciding by the direction's sign alone measured ~30% slower on the room's primary
+    rays), and the two-children case is written out for each order (a shared block behind a flag
+    measured ~10% slower: Warp merges every variable a branch assigns). Entries are pushed with t_near no later than the entry below them (the stack stays
+    ordered although fat intervals overlap), so after a leaf the search ends once the best hit lies
+    before the top entry's t_near. A new best hit that lies before the leaf it was found in can only
+    be a grazing one whose plane-equation t is away from its triangle (the float32 inside test passed
+    a ray just beside it); a triangle in a later leaf may then report a smaller t as well, so from
+    then on every remaining interval is visited (the result is brute force's). Arrays and the ray's
+    origin / reciprocal are hoisted out of the loop (one copy per ray). NaN in a pad comparison
+    (only inf - inf) visits both children."""
     best = empty_hit()
     if not ray_valid(ray):
         return best
-    r = ray_box(ray, h.lo, h.hi, tmin, tmax)
+    delta = ray_delta(h, ray)
+    r = root_interval(h, ray, delta, tmin, tmax)
     tn = r[0]
     tf = r[1]
     if not (tn <= tf):
@@ -705,17 +781,16 @@ def kdtree_stack(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) ->
     splits = h.splits
     prims = h.prims
     o = ray.o
-    inv = ray.inv_d
+    inv, pad = plane_recips(ray, delta)
     st_node = wp.empty(shape=STACK_SIZE, dtype=int)
     st_tn = wp.empty(shape=STACK_SIZE, dtype=float)
     st_tf = wp.empty(shape=STACK_SIZE, dtype=float)
     sp = int(0)
     node = int(0)
-    cost = int(0)
-    steps = int(0)
+    steps = int(0)  # nodes visited (the cost)
+    exhaustive = bool(False)
     while steps < MAX_STEPS:
         steps += 1
-        cost += 1
         w0 = words[2 * node]
         if not node_is_leaf(w0):
             a = node_axis(w0)
@@ -723,48 +798,90 @@ def kdtree_stack(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) ->
             oa = o[a]
             ia = inv[a]
             ts = (s - oa) * ia
-            # below_first, inlined: on the plane, the sign of inv_d decides
-            first = node_below_child(words[2 * node + 1])
-            second = first + 1
-            if not (oa < s or (oa == s and ia < 0.0)):
-                second = first
-                first = first + 1
-            if ts > tf or ts <= 0.0:
-                node = first
-            elif ts < tn:
-                node = second
-            elif words[2 * first] == EMPTY_LEAF:
-                node = second  # visiting the empty near leaf and popping would give the same
-                tn = ts
-            elif words[2 * second] != EMPTY_LEAF:
-                st_node[sp] = second
-                st_tn[sp] = ts
-                st_tf[sp] = tf
-                sp += 1
-                node = first
-                tf = ts
-            else:
-                node = first  # an empty far leaf is never pushed
-                tf = ts
+            pa = pad[a]
+            hi1 = ts + pa  # end of the interval of the child the ray comes from
+            lo2 = ts - pa  # start of the other child's
+            near = node_below_child(words[2 * node + 1])
+            far = near + 1
+            below = oa < s or (oa == s and ia < 0.0)
+            if not below:
+                near = far
+                far = near - 1
+            if below == (ia > 0.0):  # towards the far side: near, then far
+                if lo2 > tf:
+                    node = near
+                elif hi1 < tn:
+                    node = far
+                else:
+                    t2 = tn
+                    if lo2 > tn:
+                        t2 = lo2
+                    t1 = tf
+                    if hi1 < tf:
+                        t1 = hi1
+                    if words[2 * near] == EMPTY_LEAF:
+                        node = far  # visiting the empty leaf and popping would give the same
+                        tn = t2
+                    elif words[2 * far] != EMPTY_LEAF:
+                        if sp > 0:
+                            if st_tn[sp - 1] < t2:
+                                t2 = st_tn[sp - 1]  # keep the stack ordered (a wider interval is exact too)
+                        st_node[sp] = far
+                        st_tn[sp] = t2
+                        st_tf[sp] = tf
+                        sp += 1
+                        node = near
+                        tf = t1
+                    else:
+                        node = near  # an empty leaf is never pushed
+                        tf = t1
+            elif hi1 < tn:  # away from it: the far side lies behind
+                node = near
+            else:  # the ray starts within the pad of the plane: far (behind) first, then near
+                t2 = tn
+                if lo2 > tn:
+                    t2 = lo2
+                t1 = tf
+                if hi1 < tf:
+                    t1 = hi1
+                if words[2 * far] == EMPTY_LEAF:
+                    node = near
+                    tn = t2
+                elif words[2 * near] != EMPTY_LEAF:
+                    if sp > 0:
+                        if st_tn[sp - 1] < t2:
+                            t2 = st_tn[sp - 1]
+                    st_node[sp] = near
+                    st_tn[sp] = t2
+                    st_tf[sp] = tf
+                    sp += 1
+                    node = far
+                    tf = t1
+                else:
+                    node = far
+                    tf = t1
             continue
         n = leaf_count(w0)
         off = leaf_offset(words[2 * node + 1])
+        t_prev = best.t
         for q in range(n):
             best = test_prim(h.tris, ray, prims[off + q], tmin, best)
             if any_hit != 0 and best.prim >= 0:
                 break
-        if best.prim >= 0 and (any_hit != 0 or best.t <= tf):
+        if any_hit != 0 and best.prim >= 0:
             break
-        # pop the next interval; entries are ordered, so one beyond the hit ends the search
+        if best.t < t_prev and best.t < tn:
+            exhaustive = True  # a hit before this leaf (see above): no early end from now on
+        # pop the next interval; the top one starts first, so a hit before it ends the search
         if sp == 0:
+            break
+        if best.t < st_tn[sp - 1] and not exhaustive:
             break
         sp -= 1
         node = st_node[sp]
         tn = st_tn[sp]
         tf = st_tf[sp]
-        if best.prim >= 0 and best.t < tn:
-            break
-    best.cost = best.cost + cost
+    best.cost = best.cost + steps
     if best.prim < 0:
         best.t = INF
     else:
@@ -774,65 +891,187 @@ def kdtree_stack(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) ->
 
 @wp.func
 def kdtree_restart(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
-    """Stackless kd-restart with push-down (Foley & Sugerman 2005, Horn et al. 2007): after a leaf
-    the search restarts at t_far from the deepest node whose interval held the whole remaining
-    segment. Leaf intervals grow strictly (a plane at t <= t_near sends the ray to the far side),
-    so the loop always advances."""
+    """Stackless kd-restart with push-down (Foley & Sugerman 2005, Horn et al. 2007) over the same
+    fat planes and the same near/far decisions as kdtree_stack. Fat intervals overlap, so progress
+    cannot be a t value (a restart at t_far would skip a thin child whose interval lies inside the
+    one just left, and a restart at a reduced t would loop); instead a restart trail (Laine 2010) of
+    one bit per level below the restart node says which child the next descent takes: it
+    re-descends to the next leaf in exactly the order the stack traversal visits them. The restart
+    node moves down (push-down) while no pending sibling lies above it; after a leaf the search ends
+    once the best hit lies before every pending sibling's interval (or goes on to the end after a
+    grazing hit before its leaf, as in kdtree_stack). Each descent follows the trail first (no
+    emptiness tests), then chooses freely."""
     best = empty_hit()
     if not ray_valid(ray):
         return best
-    r = ray_box(ray, h.lo, h.hi, tmin, tmax)
-    tn = r[0]
-    t_end = r[1]
-    if not (tn <= t_end):
+    delta = ray_delta(h, ray)
+    r = root_interval(h, ray, delta, tmin, tmax)
+    if not (r[0] <= r[1]):
         return best
     best.t = tmax
-    restart = int(0)
-    cost = int(0)
-    steps = int(0)
+    words = h.words
+    splits = h.splits
+    o = ray.o
+    inv, pad = plane_recips(ray, delta)
+    one = wp.int64(1)
+    rnode = int(0)  # restart node and its interval
+    rtn = r[0]
+    rtf = r[1]
+    trail = wp.int64(0)  # bit i: take the later child i levels below rnode (for i < tlen)
+    tlen = int(0)
+    steps = int(0)  # nodes visited (the cost)
+    exhaustive = bool(False)
     while steps < MAX_STEPS:
-        node = restart
-        tf = t_end
-        push_down = bool(True)
-        # descend to the leaf that holds t_near
+        node = rnode
+        tn = rtn
+        tf = rtf
+        d = int(0)  # level below rnode
+        path = wp.int64(0)
+        deepest = int(-1)  # deepest level with a pending later child
+        min_pend = float(INF)  # earliest start of a pending later child
+        # 1. the trail: the prefix of the previous path, then the later child of its deepest pending
+        #    level (inner nodes all; the choices were valid when they were made)
+        while d < tlen:
+            steps += 1
+            w0 = words[2 * node]
+            a = node_axis(w0)
+            s = splits[2 * node]
+            oa = o[a]
+            ia = inv[a]
+            ts = (s - oa) * ia
+            pa = pad[a]
+            lo2 = ts - pa
+            near = node_below_child(words[2 * node + 1])
+            far = near + 1
+            below = oa < s or (oa == s and ia < 0.0)
+            if not below:
+                near = far
+                far = near - 1
+            pend = bool(False)
+            take2 = ((trail >> wp.int64(d)) & one) != wp.int64(0)  # the later child in t order
+            if below == (ia > 0.0):  # towards the far side: t order near, far (branches as below)
+                if take2:
+                    node = far
+                    if lo2 > tn:
+                        tn = lo2
+                else:
+                    node = near
+                    hi1 = ts + pa
+                    if hi1 < tf:
+                        tf = hi1
+                    if not (lo2 > tf):
+                        pend = words[2 * far] != EMPTY_LEAF
+            elif take2:
+                node = near
+                if lo2 > tn:
+                    tn = lo2
+            else:
+                node = far
+                hi1 = ts + pa
+                if hi1 < tf:
+                    tf = hi1
+                if not (lo2 > tf):
+                    pend = words[2 * near] != EMPTY_LEAF
+            if deepest < 0 and not pend:
+                rnode = node  # nothing pending above: later descents start here
+                rtn = tn
+                rtf = tf
+                trail = trail >> one
+                tlen -= 1
+            else:
+                if take2:
+                    path = path | (one << wp.int64(d))
+                if pend:
+                    deepest = d
+                    t2 = tn
+                    if lo2 > tn:
+                        t2 = lo2
+                    if t2 < min_pend:
+                        min_pend = t2
+                d += 1
+        # 2. free descent to the first leaf with a non-empty interval (the cases written out as in
+        #    kdtree_stack; bit: the later child in t order was taken)
         while steps < MAX_STEPS:
             steps += 1
-            cost += 1
-            w0 = h.words[2 * node]
-            w1 = h.words[2 * node + 1]
+            w0 = words[2 * node]
             if node_is_leaf(w0):
                 break
             a = node_axis(w0)
-            s = h.splits[2 * node]
-            ts = (s - ray.o[a]) * ray.inv_d[a]
-            first = node_below_child(w1)
-            second = first + 1
-            if not below_first(ray, a, s):
-                first = second
-                second = first - 1
-            if ts > tf or ts <= 0.0:
-                node = first
-            elif ts <= tn:
-                node = second
+            s = splits[2 * node]
+            oa = o[a]
+            ia = inv[a]
+            ts = (s - oa) * ia
+            pa = pad[a]
+            hi1 = ts + pa
+            lo2 = ts - pa
+            near = node_below_child(words[2 * node + 1])
+            far = near + 1
+            below = oa < s or (oa == s and ia < 0.0)
+            if not below:
+                near = far
+                far = near - 1
+            bit = int(0)
+            pend = bool(False)
+            if below == (ia > 0.0):  # towards the far side: near, then far
+                if lo2 > tf:
+                    node = near
+                elif hi1 < tn:
+                    node = far
+                    bit = 1
+                elif words[2 * near] == EMPTY_LEAF:
+                    node = far
+                    bit = 1
+                    if lo2 > tn:
+                        tn = lo2
+                else:
+                    pend = words[2 * far] != EMPTY_LEAF
+                    node = near
+                    if hi1 < tf:
+                        tf = hi1
+            elif hi1 < tn:  # away from it: the far side lies behind
+                node = near
+                bit = 1
+            elif words[2 * far] == EMPTY_LEAF:  # within the pad of the plane: far (behind) first
+                node = near
+                bit = 1
+                if lo2 > tn:
+                    tn = lo2
             else:
-                node = first
-                tf = ts
-                push_down = False
-            if push_down:
-                restart = node
-        w0 = h.words[2 * node]
-        w1 = h.words[2 * node + 1]
+                pend = words[2 * near] != EMPTY_LEAF
+                node = far
+                if hi1 < tf:
+                    tf = hi1
+            if deepest < 0 and not pend:
+                rnode = node
+                rtn = tn
+                rtf = tf
+            else:
+                if bit != 0:
+                    path = path | (one << wp.int64(d))
+                if pend:
+                    deepest = d
+                    t2 = tn
+                    if lo2 > tn:
+                        t2 = lo2
+                    if t2 < min_pend:
+                        min_pend = t2
+                d += 1
+        w0 = words[2 * node]
         if not node_is_leaf(w0):
             break  # step cap reached mid-descent
-        best = test_leaf(h, ray, w0, w1, tmin, best, any_hit)
-        if best.prim >= 0 and (any_hit != 0 or best.t <= tf):
+        t_prev = best.t
+        best = test_leaf(h, ray, w0, words[2 * node + 1], tmin, best, any_hit)
+        if any_hit != 0 and best.prim >= 0:
             break
-        if tf >= t_end:
+        if best.t < t_prev and best.t < tn:
+            exhaustive = True  # as in kdtree_stack
+        if deepest < 0 or (best.t < min_pend and not exhaustive):
             break
-        tn = tf
-        if best.prim >= 0 and best.t < tn:
-            break
-    best.cost = best.cost + cost
+        # next: the later child of the deepest pending level
+        b = one << wp.int64(deepest)
+        trail = (path & (b - one)) | b
+        tlen = deepest + 1
+    best.cost = best.cost + steps
     if best.prim < 0:
         best.t = INF
     else:
@@ -841,11 +1080,25 @@ def kdtree_restart(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) 
 
 
 @wp.func
-def kdtree_query(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, any_hit: int) -> Hit:
+def kdtree_query_prescaled(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, any_hit: int) -> Hit:
+    """The query for a direction whose largest component is already in [1, 2) or which is otherwise
+    safe (the library's trace kernel scales every direction by an exact power of two first)."""
     ray = make_ray(o, d)
     if h.traversal == 0:
         return kdtree_stack(h, ray, tmin, tmax, any_hit)
     return kdtree_restart(h, ray, tmin, tmax, any_hit)
+
+
+@wp.func
+def kdtree_query(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, any_hit: int) -> Hit:
+    """Any direction length: d is first scaled by an exact power of two so that max |d| is in [1, 2)
+    (geometry.direction_scale); t and the interval scale back exactly, so a user kernel's unscaled
+    direction gives the same result as accel.trace (components below 1e-30 of the largest are then
+    truly negligible next to the traversal pad, whatever their sign)."""
+    s = direction_scale(d)
+    r = kdtree_query_prescaled(h, o, d * s, tmin / s, tmax / s, any_hit)
+    r.t = r.t * s
+    return r
 
 
 @wp.func
@@ -856,3 +1109,14 @@ def kdtree_closest_hit(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: flo
 @wp.func
 def kdtree_any_hit(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
     return kdtree_query(h, o, d, tmin, tmax, 1)
+
+
+# the library's trace kernel has scaled the direction already (accel.make_trace_kernel)
+@wp.func
+def kdtree_closest_hit_prescaled(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    return kdtree_query_prescaled(h, o, d, tmin, tmax, 0)
+
+
+@wp.func
+def kdtree_any_hit_prescaled(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    return kdtree_query_prescaled(h, o, d, tmin, tmax, 1)

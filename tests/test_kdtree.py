@@ -10,7 +10,7 @@ from scenes.procedural import make_scene
 from warp_accel.kernels import kdtree as K
 from warp_accel.kernels.geometry import Hit  # noqa: F401  (the user kernel's return type)
 
-from conftest import build_cached
+from conftest import build_cached, check_against
 
 TRAVERSALS = ["stack", "restart"]
 RNG_SEED = 11
@@ -365,3 +365,314 @@ def test_triangles_in_split_planes(traversal, clip):
     d[: n // 4, 0] = 0.0  # rays inside the planes
     for any_hit in (False, True):
         check(scene, o, d, traversal, any_hit=any_hit, clip=clip)
+
+
+# ---------------------------------------------------------------- issue 9: rounding, planes, far views
+VARIANTS = [pytest.param(p, id=name) for name, p in wa.accel._REGISTRY["kdtree"].variants()]
+
+
+@wp.kernel
+def direct_kernel(h: K.KdTree, origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
+                  tmaxs: wp.array(dtype=float), any_hit: int, out_t: wp.array(dtype=float),
+                  out_prim: wp.array(dtype=int)):
+    """A user kernel: the @wp.func queries with the caller's (unscaled) directions."""
+    i = wp.tid()
+    if any_hit != 0:
+        hit = K.kdtree_any_hit(h, origins[i], directions[i], 0.0, tmaxs[i])
+    else:
+        hit = K.kdtree_closest_hit(h, origins[i], directions[i], 0.0, tmaxs[i])
+    out_t[i] = hit.t
+    out_prim[i] = hit.prim
+
+
+def direct(accel, o, d, tmax=np.inf, any_hit=False):
+    n = len(o)
+    t = wp.empty(n, dtype=float)
+    prim = wp.empty(n, dtype=int)
+    tm = np.broadcast_to(np.asarray(tmax, np.float32), (n,)).copy()
+    wp.launch(direct_kernel, n, [accel.handle, wp.array(np.asarray(o, np.float32), dtype=wp.vec3),
+                                 wp.array(np.asarray(d, np.float32), dtype=wp.vec3), wp.array(tm, dtype=float),
+                                 int(any_hit), t, prim])
+    return t.numpy(), prim.numpy()
+
+
+def point_triangle_distance(p, tri):
+    """Euclidean distance (float64) from point p to the triangle tri (3, 3)."""
+    a, b, c = tri
+    n = np.cross(b - a, c - a)
+    nn = float(n @ n)
+    if nn > 0.0:
+        q = p - (float((p - a) @ n) / nn) * n
+        u = float(np.cross(b - q, c - q) @ n) / nn
+        v = float(np.cross(c - q, a - q) @ n) / nn
+        if u >= 0.0 and v >= 0.0 and u + v <= 1.0:
+            return float(np.linalg.norm(p - q))
+
+    def seg(x, y):
+        e = y - x
+        ee = float(e @ e)
+        s = 0.0 if ee == 0.0 else min(1.0, max(0.0, float((p - x) @ e) / ee))
+        return float(np.linalg.norm(p - (x + s * e)))
+
+    return min(seg(a, b), seg(b, c), seg(c, a))
+
+
+def grazing_excuse(scene, o, d, t, prim):
+    """True where brute force's t puts the hit point farther from its own triangle than the
+    traversal pad assumes (half of kernels/kdtree.py's PAD_REL * (|scene| + |o|)): a grazing ray that
+    the float32 inside test passed beside the triangle, whose plane-equation t no box around the
+    triangle can contain. Only there may the kd-tree report another (its own consistent) t."""
+    mag = float(np.abs(scene.tri_vertices).max())
+    tv = scene.tri_vertices.astype(np.float64)
+    out = np.zeros(len(t), bool)
+    for i in range(len(t)):
+        p = o[i].astype(np.float64) + float(t[i]) * d[i].astype(np.float64)
+        tol = 2.0**-20 * (mag + float(np.abs(o[i]).max()))
+        out[i] = point_triangle_distance(p, tv[prim[i]]) > tol
+    return out
+
+
+def assert_as_brute_force(scene, o, d, params, tmin=0.0, tmax=np.inf, any_hits=(False, True)):
+    """What the kd-tree's own triangle test finds: the same hit/miss as brute force, for closest hits
+    the same t (bit for bit; the one excuse: brute force's t is a grazing ray's plane distance far
+    from its triangle, see grazing_excuse) and no oracle-confirmed error. Returns the closest Hits."""
+    out = None
+    for any_hit in any_hits:
+        cmp, hits = check_against(scene, "kdtree", o, d, tmin, tmax, any_hit=any_hit, **params)
+        ref = build_cached(scene, "brute_force").trace(o, d, tmin, tmax, any_hit=any_hit)
+        assert cmp.ours_wrong == 0, f"{params} any_hit={any_hit}: oracle-confirmed errors {cmp}"
+        lost = np.flatnonzero(ref.hit & ~hits.hit)
+        assert lost.size == 0, f"{params} any_hit={any_hit}: {lost.size} hits of brute force lost, rays {lost[:8]}"
+        extra = np.flatnonzero(hits.hit & ~ref.hit)
+        assert extra.size == 0, f"{params} any_hit={any_hit}: {extra.size} hits brute force does not find"
+        if not any_hit:
+            dt = np.flatnonzero(hits.hit & (hits.t != ref.t))
+            dt = dt[~grazing_excuse(scene, o[dt], d[dt], ref.t[dt], ref.prim[dt])]
+            assert dt.size == 0, f"{params}: t differs from brute force on rays {dt[:8]}"
+            out = hits
+    return out
+
+
+def tagged_planes(accel):
+    planes = accel.planes()
+    w = accel.arrays["nodes"].numpy().reshape(-1, 2)
+    f = w.view(np.float32)[:, 0]
+    inner = (w[:, 0] & 3) != 3
+    for k in range(3):
+        want = np.unique(f[inner & ((w[:, 0] & 3) == k)])
+        assert planes[k].dtype == np.float32 and np.array_equal(planes[k], want)
+    return planes
+
+
+def test_variants_and_planes(soup):
+    cls = wa.accel._REGISTRY["kdtree"]
+    v = cls.variants()
+    assert v[0] == ("default", {})
+    assert len({name for name, _ in v}) == len(v)
+    assert {"traversal": "restart"} in [p for _, p in v]
+    assert {"clip": False} in [p for _, p in v]
+    for _, params in v:
+        accel = build_cached(soup, "kdtree", **params)
+        planes = tagged_planes(accel)
+        assert sum(len(p) for p in planes) <= accel.stats["nodes"] - accel.stats["leaves"]  # unique per axis
+        assert all(len(p) > 0 for p in planes)
+
+
+@pytest.mark.parametrize("params", VARIANTS)
+def test_rays_in_split_planes_of_a_closed_box(params):
+    """Issue 9 bug 1: origins exactly on the stored split planes (and on the box faces) with the
+    direction component of that axis exactly +-0, in a closed tessellated box: every ray hits, as
+    brute force does (the traversal visits both children of a plane the ray lies in)."""
+    from scenes.procedural import box_mesh
+
+    v, f = box_mesh([0, 0, 0], [4, 4, 4], res=(4, 4, 4), inward=True)
+    scene = wa.Scene(v.astype(np.float32), f.astype(np.int32), name="box4")
+    accel = build_cached(scene, "kdtree", **params)
+    planes = tagged_planes(accel)
+    rng = np.random.default_rng(RNG_SEED)
+    o_list, d_list = [], []
+    for a in range(3):
+        for x in np.concatenate([planes[a], np.float32([0.0, 4.0])]):
+            n = 12
+            o = rng.uniform(0.0, 4.0, (n, 3)).astype(np.float32)
+            o[: n // 3] = np.round(o[: n // 3])  # on lattice edges / vertices too
+            o[:, a] = x
+            d = random_dirs(rng, n)
+            d[:, a] = np.where(rng.random(n) < 0.5, 0.0, -0.0)
+            d[: n // 4] = 0.0
+            d[np.arange(n // 4), (a + 1) % 3] = rng.choice([-1.0, 1.0], n // 4)
+            o_list.append(o)
+            d_list.append(d)
+    # issue 9's example: an origin on the upper and on the lower face, direction (0, -1, 0)
+    o_list.append(np.float32([[4, 2, 2], [0, 2, 2]]))
+    d_list.append(np.float32([[0, -1, 0]] * 2))
+    o = np.concatenate(o_list)
+    d = np.concatenate(d_list)
+    hits = assert_as_brute_force(scene, o, d, params)
+    assert hits.hit.all(), f"{int((~hits.hit).sum())} rays escaped a closed box"
+    np.testing.assert_array_equal(hits.t[-2:], np.float32([2.0, 2.0]))
+
+
+@pytest.fixture(scope="module")
+def icosphere4():
+    import trimesh
+
+    m = trimesh.creation.icosphere(4)
+    return wa.Scene(m.vertices.astype(np.float32), m.faces.astype(np.int32), name="icosphere4")
+
+
+@pytest.mark.parametrize("params", VARIANTS)
+def test_split_at_zero_origin_at_zero(params, icosphere4):
+    """Issue 9 bug 2: a split plane at 0 (stored as a denormal: the axis tag in the low mantissa
+    bits) and origins with a coordinate exactly 0; with |d| >= 2 the plane distance underflows to 0.
+    From the centre of the closed sphere nothing escapes, through accel.trace and through a user
+    kernel with the unscaled directions."""
+    accel = build_cached(icosphere4, "kdtree", **params)
+    planes = tagged_planes(accel)
+    assert any(((p != 0) & (np.abs(p) < 1e-37)).any() for p in planes), "no denormal split: the test lost its case"
+    bf = build_cached(icosphere4, "brute_force")
+    o1 = np.zeros((1, 3), np.float32)
+    d1 = np.float32([[0.3, 2, 0.2]])
+    t_ref = bf.trace(o1, d1).t
+    assert t_ref[0] == pytest.approx(0.4916, abs=1e-4)
+    np.testing.assert_array_equal(accel.trace(o1, d1).t, t_ref)
+    for k in (1.0, 2.0, 4.0):
+        t, _ = direct(accel, o1, d1 * np.float32(k))
+        np.testing.assert_array_equal(t * np.float32(k), t_ref)
+    rng = np.random.default_rng(RNG_SEED)
+    o = np.zeros((1024, 3), np.float32)
+    u = random_dirs(rng, 1024)
+    u[:64, rng.integers(0, 3)] = 0.0  # some of them lie in the planes through 0 as well
+    for length in (1.0, 4.0, 8.0):
+        d = (u * np.float32(length)).astype(np.float32)
+        hits = assert_as_brute_force(icosphere4, o, d, params)
+        assert hits.hit.all(), f"|d| = {length}: {int((~hits.hit).sum())} rays escaped"
+        for any_hit in (False, True):
+            t, prim = direct(accel, o, d, any_hit=any_hit)
+            assert np.isfinite(t).all() and (prim >= 0).all(), f"|d| = {length}, user kernel: rays escaped"
+            if not any_hit:
+                np.testing.assert_array_equal(t, hits.t)
+
+
+@pytest.mark.parametrize("params", VARIANTS)
+def test_tmax_one_ulp_above_the_hit(params):
+    """Issue 9 bug 3: a flat root box and tmax = nextafter(t_hit): the hit is found (closest and
+    any-hit, trace and user kernel); tmax = t_hit finds nothing."""
+    scene = wa.Scene(np.float32([[3, 1, 4], [4, 1, 4], [4, 2, 4]]), np.int32([[0, 1, 2]]), name="one_triangle")
+    o = np.float32([[3.02357, 2.1808002, 1.2199064]])
+    d = np.float32([[0.31185856, -0.25610885, 0.9149604]])
+    accel = build_cached(scene, "kdtree", **params)
+    t_hit = build_cached(scene, "brute_force").trace(o, d).t
+    assert np.isfinite(t_hit[0])
+    up = np.nextafter(t_hit, np.float32(np.inf))
+    for any_hit in (False, True):
+        h = accel.trace(o, d, 0.0, up, any_hit=any_hit)
+        assert h.hit.all(), f"any_hit={any_hit}: tmax = nextafter(t_hit) lost the hit"
+        t, _ = direct(accel, o, d, up, any_hit=any_hit)
+        assert np.isfinite(t).all()
+        assert not accel.trace(o, d, 0.0, t_hit, any_hit=any_hit).hit.any()
+    np.testing.assert_array_equal(accel.trace(o, d, 0.0, up).t, t_hit)
+
+
+@pytest.fixture(scope="module")
+def tiny_sphere():
+    import trimesh
+
+    m = trimesh.creation.icosphere(5)
+    return wa.Scene((m.vertices * 1e-3).astype(np.float32), m.faces.astype(np.int32), name="tiny_sphere")
+
+
+@pytest.mark.parametrize("params", VARIANTS)
+def test_small_dense_object_from_far(params, tiny_sphere):
+    """Issue 9 bug 4: icosphere(5) of radius 1e-3 seen from 1000 (rays aimed at points inside
+    triangles) and from 3e6 (along the axes, so that float32 directions still aim at it): the
+    kd-tree finds exactly what its triangle test finds (restart lost 404 of 2000 at 1000)."""
+    rng = np.random.default_rng(RNG_SEED)
+    tv = tiny_sphere.tri_vertices.astype(np.float64)
+    n = 300
+    pick = rng.integers(0, len(tv), 2 * n)
+    target = np.einsum("ij,ijk->ik", rng.dirichlet([1.0, 1.0, 1.0], 2 * n), tv[pick])
+    o1 = (target[:n] + random_dirs(rng, n).astype(np.float64) * 1000.0).astype(np.float32)
+    axis = rng.integers(0, 3, n)
+    o2 = target[n:].copy()
+    o2[np.arange(n), axis] += rng.choice([-3e6, 3e6], n)
+    o2 = o2.astype(np.float32)
+    o = np.concatenate([o1, o2])
+    d = (target - o.astype(np.float64)).astype(np.float32)
+    hits = assert_as_brute_force(tiny_sphere, o, d, params)
+    assert hits.hit[:n].mean() > 0.9 and hits.hit[n:].mean() > 0.9  # the rays do aim at the object
+
+
+@pytest.mark.parametrize("params", VARIANTS)
+def test_origins_ten_thousand_scene_sizes_away(params, room):
+    """Issue 11: origins 1e4 scene sizes away (the minimum node width only assumed ~16), aimed at
+    points on triangles of the room and of a fine sphere, and the same rays with the direction scaled
+    by 2^-40 and 2^40 through a user kernel (unscaled): exactly what brute force finds, t scaling back
+    bit for bit (before: t of a farther triangle on 2 of 2000 room rays, 1 sphere ray for restart)."""
+    rng = np.random.default_rng(5)
+    sphere = sphere4()
+    for scene in (room, sphere):
+        tv = scene.tri_vertices.astype(np.float64)
+        n = 2000
+        target = np.einsum("ij,ijk->ik", rng.dirichlet([1.0, 1.0, 1.0], n), tv[rng.integers(0, len(tv), n)])
+        o = (target + random_dirs(rng, n).astype(np.float64) * 1e4 * scene.diagonal).astype(np.float32)
+        d = (target - o.astype(np.float64)).astype(np.float32)
+        hits = assert_as_brute_force(scene, o, d, params)
+        assert hits.hit.mean() > 0.9
+        accel = build_cached(scene, "kdtree", **params)
+        for k in (-40, 40):
+            s = np.float32(2.0**k)
+            t, prim = direct(accel, o, d * s)
+            np.testing.assert_array_equal(np.isfinite(t), hits.hit)
+            np.testing.assert_array_equal(t[hits.hit] * s, hits.t[hits.hit])
+
+
+_sphere4 = []
+
+
+def sphere4():
+    if not _sphere4:
+        _sphere4.append(make_scene("sphere", seed=0, subdivisions=4))
+    return _sphere4[0]
+
+
+@pytest.mark.parametrize("any_hit", [False, True])
+def test_restart_visits_like_the_stack(room, any_hit):
+    """The restart trail re-descends to the leaves in the stack traversal's order: identical t and
+    primitive per ray (also any-hit), on rays with zero direction components and on-plane origins."""
+    rng = np.random.default_rng(RNG_SEED)
+    n = 4000
+    o = box_points(room, rng, n, grow=0.2)
+    d = random_dirs(rng, n)
+    d[: n // 4, 1] = 0.0
+    stack = build_cached(room, "kdtree")
+    restart = build_cached(room, "kdtree", traversal="restart")
+    planes = tagged_planes(stack)
+    o[: n // 8, 1] = rng.choice(planes[1], n // 8)
+    a = stack.trace(o, d, any_hit=any_hit)
+    b = restart.trace(o, d, any_hit=any_hit)
+    np.testing.assert_array_equal(a.t, b.t)
+    np.testing.assert_array_equal(a.prim, b.prim)
+
+
+@pytest.mark.parametrize("scale", [1e-20, 1e20, 1e30])
+def test_scene_magnitudes(room, scale):
+    """A scene scaled by 1e-20 .. 1e30 builds the same kind of tree (areas and volumes were taken in
+    float32 and overflowed: one leaf) and traces exactly like brute force, rays with zero direction
+    components included (the 1e30 reciprocal times a pad of 1e25 was inf - inf), at about the cost of
+    the unscaled scene."""
+    scene = wa.Scene((room.vertices.astype(np.float64) * scale).astype(np.float32), room.faces, name=f"room x{scale:g}")
+    rng = np.random.default_rng(RNG_SEED)
+    n = 2000
+    o1 = box_points(room, rng, n, grow=0.0)
+    o = (o1.astype(np.float64) * scale).astype(np.float32)
+    d = random_dirs(rng, n)
+    d[: n // 3, 0] = 0.0
+    d[n // 3: n // 2] *= np.float32(scale)
+    for params in ({}, {"traversal": "restart"}):
+        accel = build_cached(scene, "kdtree", **params)
+        assert accel.stats["nodes"] > 1000
+        hits = assert_as_brute_force(scene, o, d, params)
+        assert hits.hit.mean() > 0.9
+        unscaled = build_cached(room, "kdtree", **params).trace(o1, d)
+        assert hits.cost.mean() < 1.5 * unscaled.cost.mean(), (params, hits.cost.mean(), unscaled.cost.mean())

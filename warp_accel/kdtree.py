@@ -35,8 +35,11 @@ class KdTreeAccel(Accel):
     ``kdtree_closest_hit(accel.handle, o, d, tmin, tmax)`` and ``kdtree_any_hit``."""
 
     handle_type = K.KdTree
-    closest_fn = K.kdtree_closest_hit
-    any_fn = K.kdtree_any_hit
+    # the trace kernel scales every direction to max |d| in [1, 2) first (exactly, by a power of two),
+    # so it calls the queries that skip the kd-tree's own rescale; user kernels call
+    # kdtree_closest_hit / kdtree_any_hit, which rescale any direction
+    closest_fn = K.kdtree_closest_hit_prescaled
+    any_fn = K.kdtree_any_hit_prescaled
 
     @classmethod
     def defaults(cls):
@@ -60,6 +63,21 @@ class KdTreeAccel(Accel):
             "traversal": "stack",  # "stack" (near/far) or "restart" (stackless kd-restart)
             "max_memory_bytes": 2**32,
         }
+
+    @classmethod
+    def variants(cls):
+        """Default (stack traversal, clipped bounds), the stackless restart traversal, and the build
+        without clipping (another bound-event code path)."""
+        return [("default", {}), ("restart", {"traversal": "restart"}), ("clip=off", {"clip": False})]
+
+    def planes(self):
+        """Split planes per axis exactly as the traversal reads them (word0 of inner nodes as float32,
+        axis tag in the low mantissa bits included), sorted and unique."""
+        w = self.arrays["nodes"].numpy().reshape(-1, 2)
+        f = w.view(np.float32)[:, 0]
+        inner = (w[:, 0] & 3) != 3
+        axis = w[:, 0] & 3
+        return [np.unique(f[inner & (axis == k)]).astype(np.float32) for k in range(3)]
 
     def _check_params(self):
         super()._check_params()
@@ -179,7 +197,16 @@ class KdTreeAccel(Accel):
         vol_eps = max(diag * 1e-6, 1e-30)
         root_vol = float(np.prod(np.maximum(ext, vol_eps)))
         min_volume = p("min_volume") * root_vol
-        # thinnest child slab: far above float rounding of t for rays from within ~16 scene sizes
+        # areas and volumes are computed of extents times this power of two (largest root extent in
+        # [1, 2)): exact, so trees are the same as unscaled, but scenes of magnitude 1e20 or 1e-20 no
+        # longer overflow / underflow float32 (which made them one leaf)
+        ext_max = float(ext.max())
+        area_scale = 2.0 ** -math.floor(math.log2(ext_max)) if ext_max > 0 and math.isfinite(ext_max) else 1.0
+        area_scale = min(max(area_scale, 2.0**-126), 2.0**126)
+        min_volume_s = min_volume * area_scale**3
+        vol_eps_s = vol_eps * area_scale
+        # thinnest child slab: a build heuristic only (slabs thinner than the traversal's rounding pad
+        # would be visited together with their neighbours); traversal is exact without it
         min_width = 1e-6 * (float(np.abs(np.concatenate([root_lo, root_hi])).max()) + diag)
 
         level_words, level_prims = [], []
@@ -217,7 +244,8 @@ class KdTreeAccel(Accel):
                     wp.launch(K.choose_split, m, [
                         nd_lo, nd_hi, nd_start, nd_count, tight_lo, tight_hi, bin_slot, bins, ref_lo, ref_hi,
                         nb, depth, max_depth, force, float(p("cost_ratio")), float(p("leaf_cost")), float(p("empty_bonus")),
-                        float(p("empty_cut")), float(min_volume), float(vol_eps), float(min_width), axis, words_f],
+                        float(p("empty_cut")), float(min_volume_s), float(vol_eps_s), float(min_width),
+                        float(area_scale), axis, words_f],
                         device=dev),
                     wp.launch(K.tag_axis, m, [axis, words], device=dev)))
                 flag_l = wp.empty(r, dtype=int, device=dev)
@@ -343,6 +371,7 @@ class KdTreeAccel(Accel):
         h.tri_ids = tri_ids
         h.lo = wp.vec3(*root_lo.tolist())
         h.hi = wp.vec3(*root_hi.tolist())
+        h.mag = float(np.abs(np.concatenate([root_lo, root_hi])).max())
         h.traversal = TRAVERSALS[p("traversal")]
         self.handle = h
         self.arrays["nodes"] = all_words

@@ -1104,7 +1104,7 @@ def markdown(result):
 
 def resolve_scene(spec):
     """A mesh path, a shared-scene name (stem or file name), or a procedural scene name."""
-    from scenes.procedural import SCENE_NAMES, make_scene
+    from warp_accel.scenes.procedural import SCENE_NAMES, make_scene
 
     if os.path.isfile(spec):
         return wa.load_scene(spec)
@@ -1161,7 +1161,7 @@ def main(argv=None, scenes=None):
     command = "python bench/benchmark.py" + (" " + shlex.join(argl) if argl else "")
     args = parse_args(argl)
     os.makedirs(args.out, exist_ok=True)
-    from scenes.procedural import default_scene
+    from warp_accel.scenes.procedural import default_scene
     from peers import EMBREE_THREADS_NOTE, embree_status
 
     jobs = list(scenes or [])

@@ -54,7 +54,7 @@ class Animation:
 
     def camera(self, width, height, device):
         """Primary rays of a camera that sees the whole animation (from its overall box)."""
-        from scenes.procedural import box_mesh
+        from warp_accel.scenes.procedural import box_mesh
 
         v, f = box_mesh(self.lo, self.hi)
         box = wa.Scene(v, f, name="box")
@@ -113,7 +113,7 @@ def default_animations(frames, sheet_res, copies, mesh="utah_teapot.ply"):
     if os.path.exists(path):
         base = wa.load_scene(path)
     else:
-        from scenes.procedural import teapot_like
+        from warp_accel.scenes.procedural import teapot_like
 
         v, f = teapot_like(3)
         base = wa.Scene(v.astype(np.float32), f.astype(np.int32), name="teapot_like (procedural)")

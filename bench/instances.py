@@ -173,7 +173,7 @@ def main(argv=None):
     hi = np.max(inst.arrays["leaf_hi"].numpy(), axis=0).astype(np.float64)
     centre, ext = 0.5 * (lo + hi), float(np.max(hi - lo))
     eye = centre + np.array([0.0, 0.45 * ext + 1.0, 0.75 * ext + 1.0])
-    from scenes.procedural import box_mesh
+    from warp_accel.scenes.procedural import box_mesh
 
     bv, bf = box_mesh(lo, hi)
     box = wa.Scene(bv, bf, name="field box")

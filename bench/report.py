@@ -132,7 +132,7 @@ def cell(s):
 
 def load_jobs(cfg, only=None):
     """(scene, inside) for the preset's shared and procedural scenes; ``only`` filters by name."""
-    from scenes.procedural import make_scene
+    from warp_accel.scenes.procedural import make_scene
 
     jobs = []
     d = wa.scenes_dir()
@@ -159,7 +159,7 @@ def load_jobs(cfg, only=None):
 
 def scene_by_spec(spec):
     """A sweep/tradeoff scene: a shared-scene stem, or (procedural name, kwargs)."""
-    from scenes.procedural import make_scene
+    from warp_accel.scenes.procedural import make_scene
 
     if isinstance(spec, (tuple, list)):
         s = make_scene(spec[0], **spec[1])

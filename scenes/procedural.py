@@ -1,6 +1,6 @@
 """Procedural test scenes, generated with numpy and deterministic by seed.
 
-    from scenes.procedural import make_scene, SCENE_NAMES, default_scene, with_degenerates
+    from warp_accel.scenes.procedural import make_scene, SCENE_NAMES, default_scene, with_degenerates
     scene = make_scene("room", seed=0)
 
 Each scene is a ``warp_accel.Scene`` with two extra attributes used by the ray generators:

@@ -203,7 +203,7 @@ def test_cuda_matches_cpu(kind):
 def test_trace_input_kinds_and_shapes(kind):
     """numpy f32/f64, wp.array (vec3 and float (..., 3)), objects with __array__; leading shapes
     (H, W, 3) and a single (3,) ray; results identical to the (N, 3) float32 path, in the input's kind."""
-    from scenes.procedural import make_scene
+    from warp_accel.scenes.procedural import make_scene
     from warp_accel import rays
 
     scene = make_scene("sphere", seed=0)
@@ -259,7 +259,7 @@ def test_pickle_and_save_load_round_trip(kind, tmp_path):
     """Built structures pickle (multiprocessing, data loaders) and save/load; hits are bit-identical."""
     import pickle
 
-    from scenes.procedural import make_scene
+    from warp_accel.scenes.procedural import make_scene
     from warp_accel import rays
 
     scene = make_scene("room")
@@ -297,7 +297,7 @@ def _eval_points(mesh: wp.uint64, prim: wp.array(dtype=int), u: wp.array(dtype=f
 @pytest.mark.parametrize("kind", ALL_KINDS)
 def test_barycentrics_in_warps_convention(kind):
     """wp.mesh_eval_position(mesh, prim, u, v) with our (u, v) gives the hit point o + t d."""
-    from scenes.procedural import make_scene
+    from warp_accel.scenes.procedural import make_scene
     from warp_accel import rays
 
     scene = make_scene("room")
@@ -317,7 +317,7 @@ def test_barycentrics_in_warps_convention(kind):
 def test_full_hit_record_against_float64(kind):
     """fields=("normal", "point", "geom_id"): unit geometric normals (winding order, or facing the
     ray), points on the triangle, mesh ids; checked in float64."""
-    from scenes.procedural import make_scene
+    from warp_accel.scenes.procedural import make_scene
     from warp_accel import rays
 
     base = make_scene("room")

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import warp_accel as wa
-from scenes.procedural import make_scene
+from warp_accel.scenes.procedural import make_scene
 
 BENCH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bench")
 sys.path.insert(0, BENCH)

@@ -8,7 +8,7 @@ import pytest
 import warp as wp
 
 import warp_accel as wa
-from scenes.procedural import make_scene
+from warp_accel.scenes.procedural import make_scene
 from warp_accel.kernels import bvh as K
 
 from conftest import build_cached

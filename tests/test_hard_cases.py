@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import warp_accel as wa
-from scenes.procedural import make_scene, with_degenerates
+from warp_accel.scenes.procedural import make_scene, with_degenerates
 
 from conftest import ALL_KINDS, check_against
 

@@ -19,7 +19,7 @@ import warp as wp
 
 import warp_accel as wa
 from warp_accel import rays as R
-from scenes.procedural import icosphere, make_scene
+from warp_accel.scenes.procedural import icosphere, make_scene
 
 U = 2.0**-24
 

@@ -6,7 +6,7 @@ import pytest
 import warp as wp
 
 import warp_accel as wa
-from scenes.procedural import make_scene
+from warp_accel.scenes.procedural import make_scene
 from warp_accel.kernels import kdtree as K
 from warp_accel.kernels.geometry import Hit  # noqa: F401  (the user kernel's return type)
 
@@ -483,7 +483,7 @@ def test_rays_in_split_planes_of_a_closed_box(params):
     """Issue 9 bug 1: origins exactly on the stored split planes (and on the box faces) with the
     direction component of that axis exactly +-0, in a closed tessellated box: every ray hits, as
     brute force does (the traversal visits both children of a plane the ray lies in)."""
-    from scenes.procedural import box_mesh
+    from warp_accel.scenes.procedural import box_mesh
 
     v, f = box_mesh([0, 0, 0], [4, 4, 4], res=(4, 4, 4), inward=True)
     scene = wa.Scene(v.astype(np.float32), f.astype(np.int32), name="box4")

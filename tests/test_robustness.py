@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import warp_accel as wa
-from scenes.procedural import box_mesh, icosphere
+from warp_accel.scenes.procedural import box_mesh, icosphere
 
 from conftest import assert_finds_what_its_test_finds as assert_exact
 from conftest import STRUCTURE_KINDS, build_cached, kind_variants

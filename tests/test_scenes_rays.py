@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 import warp_accel as wa
-from scenes.procedural import SCENE_NAMES, default_scene, make_scene, with_degenerates
+from warp_accel.scenes.procedural import SCENE_NAMES, default_scene, make_scene, with_degenerates
 from warp_accel import rays
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from scenes.procedural import make_scene
+from warp_accel.scenes.procedural import make_scene
 
 from conftest import ALL_KINDS, build_cached
 

@@ -22,17 +22,11 @@ def _load(path):
 
 
 def _inside(scene):
-    """View from inside when rays from random points of the bounding box, in random directions,
-    nearly all hit something (an enclosure); an object seen from outside lets many escape."""
-    import numpy as np
-
+    """View from inside (an interior) or from outside (an object): warp_accel.classify."""
     import warp_accel as wa
+    from warp_accel.classify import classify
 
-    lo, hi = scene.bounds
-    rng = np.random.default_rng(0)
-    o = (lo + rng.random((2048, 3)) * (hi - lo)).astype(np.float32)
-    d = rng.normal(size=(2048, 3)).astype(np.float32)
-    return float(wa.build(scene, "bvh").trace(o, d, any_hit=True).hit.mean()) > 0.85
+    return classify(scene, wa.build(scene, "bvh"))["class"] == "interior"
 
 
 def cmd_info(args):

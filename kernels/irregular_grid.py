@@ -4,15 +4,20 @@ concatenation, SAH merging, voxel-map flattening, cell expansion) and the traver
 All cell bounds are integers on the virtual grid V = D * 2^S; `cell_plane` is the one formula that
 turns such an integer into a world coordinate, used by build, merge, expansion and traversal alike.
 Voxel-map words are int32 = (target << 2) | span (span 0: leaf, target = cell; span k: inner node
-of 8^k consecutive words at target)."""
+of 8^k consecutive words at target).
+
+Traversal: conservative like the uniform grid's (every voxel that the ray widened by its rounding
+error touches is covered), hopping from expanded box to expanded box where that is unambiguous;
+see irregular_grid_query."""
 
 import warp as wp
 
 # build and traversal only: no adjoints (halves the compile time of this module)
 wp.set_module_options({"enable_backward": False})
 
-from .geometry import (Hit, Ray, Triangles, empty_hit, grid_box, grid_plane, make_ray, ray_box, ray_valid, test_prim,
-                       triangle_box_overlap)
+from .geometry import (INF, Hit, Ray, Triangles, direction_scale, empty_hit, grid_box, grid_plane, intersect_triangle,
+                       make_ray, ray_box, ray_valid, triangle_box_overlap)
+from .uniform_grid import all_triangles, fat_radius, fat_range
 
 # relative widening of triangle bbox index ranges (in units of the target cell width): the exact
 # SAT filter runs afterwards, so extra candidates only cost a test while a missing one is a hole
@@ -44,6 +49,7 @@ class IrregularGrid:
     compact: int
     cells: wp.array(dtype=wp.vec4i)
     max_steps: int
+    num_cells: int
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1005,74 +1011,505 @@ def k_lookup_voxels(info: GridInfo, voxel_map: wp.array(dtype=int), voxels: wp.a
 
 @wp.func
 def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
+    """Conservative traversal (see uniform_grid.FAT_REL): every voxel of the virtual grid that the
+    ray widened to a cube of half-size rho touches is covered, in the order the cube reaches it:
+    visited (its owning cell tested) or passed inside the expanded box of a tested cell (every
+    triangle overlapping that box is in the cell). Two modes:
+    - hop (the common case): the cube lies in the box of the cell just tested; the next voxel is
+      the one the cube enters when its leading face reaches the nearest box face, provided that it
+      straddles no voxel plane of the other axes there and reaches no other face before it has left
+      the box behind (otherwise the supercover mode takes over at that point);
+    - supercover: a 3D-DDA over voxels with per-axis front and rear voxels (see uniform_grid), back
+      to hops once the cube lies in one voxel again.
+    A hit only shortens the search (entry times are lower bounds); all planes are integer voxel
+    planes (cell_plane). Sides come from the sign of inv_d, so -0.0 acts like +0.0."""
     best = empty_hit()
     if not ray_valid(ray) or not (tmin <= tmax):
         return best
     info = grid.info
-    span = ray_box(ray, info.bmin, info.bmax, tmin, tmax)
-    if span[0] > span[1]:
+    bmin = info.bmin
+    hv = info.h
+    gv = info.g
+    vrx = info.vres[0]
+    vry = info.vres[1]
+    vrz = info.vres[2]
+    rho = fat_radius(ray.o, bmin, info.bmax)
+    fat = wp.vec3(rho, rho, rho)
+    span = ray_box(ray, bmin - fat, info.bmax + fat, tmin, tmax)
+    if not (span[0] <= span[1]):
         return best
-    # start voxel (clamped); all sides come from the sign of inv_d, so -0.0 behaves like +0.0
+    vx = ray.inv_d[0]
+    vy = ray.inv_d[1]
+    vz = ray.inv_d[2]
+    # a cube many voxels wide (a small object seen from very far: rho is a fair part of the scene)
+    # would make the walk visit (1 + 2 rho / h)^2 voxels per step, more than there are cells: then
+    # every triangle is tested once instead
+    w = 1.0 + 2.0 * rho * wp.max(wp.max(gv[0], gv[1]), gv[2])
+    if w >= 2.0 and w * w * float(vrx + vry + vrz) > float(grid.num_cells):
+        return all_triangles(grid.tris, ray, tmin, tmax, any_hit)
     p = ray.o + span[0] * ray.d
-    v = wp.vec3i(0, 0, 0)
-    pos = wp.vec3i(0, 0, 0)
-    for k in range(3):
-        v[k] = index_range((p[k] - info.bmin[k]) * info.g[k], 0, info.vres[k] - 1)
-        if ray.inv_d[k] > 0.0:
-            pos[k] = 1
-    best.t = tmax
+    sx, ex, lastx, fx, bx = fat_range(bmin[0], gv[0], vrx, p[0], vx, rho)
+    oex = ray.o[0] + float(sx) * rho  # the cube's leading face enters the next voxel at (plane - oe) * inv
+    olx = ray.o[0] - float(sx) * rho  # its trailing face leaves the voxel before the plane at (plane - ol) * inv
+    dlx = 2.0 * rho * wp.abs(vx)
+    tex = float(INF)
+    tlx = float(INF)
+    sy, ey, lasty, fy, by = fat_range(bmin[1], gv[1], vry, p[1], vy, rho)
+    oey = ray.o[1] + float(sy) * rho  # the cube's leading face enters the next voxel at (plane - oe) * inv
+    oly = ray.o[1] - float(sy) * rho  # its trailing face leaves the voxel before the plane at (plane - ol) * inv
+    dly = 2.0 * rho * wp.abs(vy)
+    tey = float(INF)
+    tly = float(INF)
+    sz, ez, lastz, fz, bz = fat_range(bmin[2], gv[2], vrz, p[2], vz, rho)
+    oez = ray.o[2] + float(sz) * rho  # the cube's leading face enters the next voxel at (plane - oe) * inv
+    olz = ray.o[2] - float(sz) * rho  # its trailing face leaves the voxel before the plane at (plane - ol) * inv
+    dlz = 2.0 * rho * wp.abs(vz)
+    tez = float(INF)
+    tlz = float(INF)
+    x0 = wp.min(fx, bx)
+    x1 = wp.max(fx, bx)
+    y0 = wp.min(fy, by)
+    y1 = wp.max(fy, by)
+    z0 = wp.min(fz, bz)
+    z1 = wp.max(fz, bz)
+    x = x0
+    y = y0
+    z = z0
+    multi = x0 != x1 or y0 != y1 or z0 != z1
+    if multi:
+        # the start cube straddles voxel planes: the supercover state
+        tex = (grid_plane(bmin[0], hv[0], fx + ex) - wp.where(fx == lastx, olx, oex)) * vx
+        if bx != fx:
+            tlx = (grid_plane(bmin[0], hv[0], bx + ex) - olx) * vx
+        tey = (grid_plane(bmin[1], hv[1], fy + ey) - wp.where(fy == lasty, oly, oey)) * vy
+        if by != fy:
+            tly = (grid_plane(bmin[1], hv[1], by + ey) - oly) * vy
+        tez = (grid_plane(bmin[2], hv[2], fz + ez) - wp.where(fz == lastz, olz, oez)) * vz
+        if bz != fz:
+            tlz = (grid_plane(bmin[2], hv[2], bz + ez) - olz) * vz
+    # the ray in voxel coordinates (u = og + t * dg) and the cube half-size in voxel units, per axis
+    ogx = (ray.o[0] - bmin[0]) * gv[0]
+    dgx = ray.d[0] * gv[0]
+    ogy = (ray.o[1] - bmin[1]) * gv[1]
+    dgy = ray.d[1] * gv[1]
+    ogz = (ray.o[2] - bmin[2]) * gv[2]
+    dgz = ray.d[2] * gv[2]
+    rgx = rho * gv[0]
+    rgy = rho * gv[1]
+    rgz = rho * gv[2]
+
+    best_t = tmax  # search bound; a hit shortens it
+    best_p = int(-1)
+    best_u = float(0.0)
+    best_v = float(0.0)
+    cost = int(0)
+    tests = int(0)
+    tris = grid.tris
+    refs = grid.refs
+    voxel_map = grid.voxel_map
+    lastc = int(-1)  # the cell tested last, and its (expanded) box in voxels
+    clo = wp.vec3i(0, 0, 0)
+    chi = wp.vec3i(0, 0, 0)
+    # hop mode: the cube lies in box [clo, chi) from t0 on (before t0 it also touched the voxel behind
+    # the last crossed face, on axis kh); vis is the voxel to visit next
+    hop = not multi
+    hopped = hop  # a hop has happened (or starts at once)
+    t0 = float(-INF)
+    kh = int(0)
+    vis = wp.vec3i(x0, y0, z0)
+    need_visit = bool(True)
+    tpend = float(INF)  # supercover mode: INF, or the fast state (see uniform_grid)
+    kpend = int(0)
+    done = bool(False)
     steps = int(0)
     while steps < grid.max_steps:
+        if need_visit:
+            need_visit = False
+            cell = lastc
+            # outside hops, a voxel in the box of the cell tested last is covered: no look-up
+            inside = vis[0] >= clo[0] and vis[0] < chi[0] and vis[1] >= clo[1] and vis[1] < chi[1]
+            if hop or lastc < 0 or not (inside and vis[2] >= clo[2] and vis[2] < chi[2]):
+                cell = lookup(voxel_map, info, vis)
+                cost += 1
+            if cell != lastc:
+                lastc = cell
+                clo, chi, first, end = load_cell(grid, cell)
+                for i in range(first, end):
+                    prim = refs[i]
+                    q = intersect_triangle(tris, ray, prim, tmin, best_t)
+                    tests += 1
+                    if q[0] < best_t:
+                        best_t = q[0]
+                        best_u = q[1]
+                        best_v = q[2]
+                        best_p = prim
+                        if any_hit != 0:
+                            done = True
+                            break
+                if done:
+                    break
+            if multi:
+                # the rest of the block (odometer, x fastest)
+                if x < x1:
+                    x += 1
+                    vis = wp.vec3i(x, y, z)
+                    need_visit = True
+                    continue
+                if y < y1 or z < z1:
+                    x = x0
+                    if y < y1:
+                        y += 1
+                    else:
+                        y = y0
+                        z += 1
+                    vis = wp.vec3i(x, y, z)
+                    need_visit = True
+                    continue
+                multi = False
         steps += 1
-        c = lookup(grid.voxel_map, info, v)
-        l4, h4, first, end = load_cell(grid, c)
-        # exit through the (expanded) box, on integer planes
-        tp = wp.vec3(0.0, 0.0, 0.0)
-        for k in range(3):
-            far = l4[k]
-            if pos[k] != 0:
-                far = h4[k]
-            tp[k] = (cell_plane(info, k, far) - ray.o[k]) * ray.inv_d[k]
-        tx = wp.min(wp.min(tp[0], tp[1]), tp[2])
-        for i in range(first, end):
-            best = test_prim(grid.tris, ray, grid.refs[i], tmin, best)
-            if any_hit != 0 and best.prim >= 0:
-                best.cost += steps
-                return best
-        # deferred acceptance: a hit beyond the exit only shortens the interval
-        if best.t <= tx:
-            break
-        fp = ray.o + tx * ray.d
-        out = False
-        for k in range(3):
-            cand = int(0)
-            if tp[k] == tx:
-                # every tied axis steps at once (edge and corner exits)
-                if pos[k] != 0:
-                    cand = h4[k]
+        if hop:
+            hopped = True
+            # when the cube reaches each face of the box (at the end of the grid: leaves the grid)
+            tb = float(INF)
+            kb = int(0)
+            kx = chi[0]
+            inx = chi[0] - 1
+            if sx < 0:
+                kx = clo[0]
+                inx = clo[0]
+            tbx = (grid_plane(bmin[0], hv[0], kx) - oex) * vx
+            if tbx < tb:
+                tb = tbx
+                kb = 0
+            ky = chi[1]
+            iny = chi[1] - 1
+            if sy < 0:
+                ky = clo[1]
+                iny = clo[1]
+            tby = (grid_plane(bmin[1], hv[1], ky) - oey) * vy
+            if tby < tb:
+                tb = tby
+                kb = 1
+            kz = chi[2]
+            inz = chi[2] - 1
+            if sz < 0:
+                kz = clo[2]
+                inz = clo[2]
+            tbz = (grid_plane(bmin[2], hv[2], kz) - oez) * vz
+            if tbz < tb:
+                tb = tbz
+                kb = 2
+            if best_t <= tb:
+                break
+            if tb > t0:
+                # the cube's voxel range on the other two axes at tb (voxel coordinates +- rho / h)
+                clean = bool(False)
+                nv = vis
+                if kb == 0:
+                    uy = ogy + tb * dgy
+                    ly = int(wp.clamp(uy - rgy, 0.0, float(vry - 1)))  # clamped >= 0: truncation is floor
+                    hy = int(wp.clamp(uy + rgy, 0.0, float(vry - 1)))
+                    uz = ogz + tb * dgz
+                    lz = int(wp.clamp(uz - rgz, 0.0, float(vrz - 1)))  # clamped >= 0: truncation is floor
+                    hz = int(wp.clamp(uz + rgz, 0.0, float(vrz - 1)))
+                    if inx == lastx:
+                        # the box reaches the end of the grid: nothing beyond; done unless another
+                        # face comes before the cube has left the grid (then the supercover state)
+                        if tby > tb + dlx and tbz > tb + dlx:
+                            break
+                    else:
+                        clean = ly == hy and lz == hz and tby > tb + dlx and tbz > tb + dlx
+                    nv = wp.vec3i(inx + sx, ly, lz)
+                    t0 = tb + dlx
+                elif kb == 1:
+                    ux = ogx + tb * dgx
+                    lx = int(wp.clamp(ux - rgx, 0.0, float(vrx - 1)))  # clamped >= 0: truncation is floor
+                    hx = int(wp.clamp(ux + rgx, 0.0, float(vrx - 1)))
+                    uz = ogz + tb * dgz
+                    lz = int(wp.clamp(uz - rgz, 0.0, float(vrz - 1)))  # clamped >= 0: truncation is floor
+                    hz = int(wp.clamp(uz + rgz, 0.0, float(vrz - 1)))
+                    if iny == lasty:
+                        # the box reaches the end of the grid: nothing beyond; done unless another
+                        # face comes before the cube has left the grid (then the supercover state)
+                        if tbx > tb + dly and tbz > tb + dly:
+                            break
+                    else:
+                        clean = lx == hx and lz == hz and tbx > tb + dly and tbz > tb + dly
+                    nv = wp.vec3i(lx, iny + sy, lz)
+                    t0 = tb + dly
                 else:
-                    cand = l4[k] - 1
+                    ux = ogx + tb * dgx
+                    lx = int(wp.clamp(ux - rgx, 0.0, float(vrx - 1)))  # clamped >= 0: truncation is floor
+                    hx = int(wp.clamp(ux + rgx, 0.0, float(vrx - 1)))
+                    uy = ogy + tb * dgy
+                    ly = int(wp.clamp(uy - rgy, 0.0, float(vry - 1)))  # clamped >= 0: truncation is floor
+                    hy = int(wp.clamp(uy + rgy, 0.0, float(vry - 1)))
+                    if inz == lastz:
+                        # the box reaches the end of the grid: nothing beyond; done unless another
+                        # face comes before the cube has left the grid (then the supercover state)
+                        if tbx > tb + dlz and tby > tb + dlz:
+                            break
+                    else:
+                        clean = lx == hx and ly == hy and tbx > tb + dlz and tby > tb + dlz
+                    nv = wp.vec3i(lx, ly, inz + sz)
+                    t0 = tb + dlz
+                if clean:
+                    # one new voxel; the cube lies in its cell's box once it has left this one
+                    vis = nv
+                    need_visit = True
+                    kh = kb
+                    continue
+                # several voxels or faces at once: the supercover state just before tb (fronts in
+                # the box; the voxels up to there are covered)
+                p2 = ray.o + tb * ray.d
+                lox = index_range((p2[0] - bmin[0]) * gv[0] - rgx, 0, vrx - 1)
+                hix = index_range((p2[0] - bmin[0]) * gv[0] + rgx, 0, vrx - 1)
+                loy = index_range((p2[1] - bmin[1]) * gv[1] - rgy, 0, vry - 1)
+                hiy = index_range((p2[1] - bmin[1]) * gv[1] + rgy, 0, vry - 1)
+                loz = index_range((p2[2] - bmin[2]) * gv[2] - rgz, 0, vrz - 1)
+                hiz = index_range((p2[2] - bmin[2]) * gv[2] + rgz, 0, vrz - 1)
+                #
+                fx = hix
+                bx = lox
+                nearx = clo[0]
+                if sx < 0:
+                    fx = lox
+                    bx = hix
+                    nearx = chi[0] - 1
+                if kb == 0:
+                    fx = inx
+                if sx > 0:
+                    fx = wp.min(wp.max(fx, vis[0]), inx)
+                    bx = wp.min(wp.max(bx, nearx), fx)
+                else:
+                    fx = wp.max(wp.min(fx, vis[0]), inx)
+                    bx = wp.max(wp.min(bx, nearx), fx)
+                tex = (grid_plane(bmin[0], hv[0], fx + ex) - wp.where(fx == lastx, olx, oex)) * vx
+                tlx = INF
+                if bx != fx:
+                    tlx = (grid_plane(bmin[0], hv[0], bx + ex) - olx) * vx
+                fy = hiy
+                by = loy
+                neary = clo[1]
+                if sy < 0:
+                    fy = loy
+                    by = hiy
+                    neary = chi[1] - 1
+                if kb == 1:
+                    fy = iny
+                if sy > 0:
+                    fy = wp.min(wp.max(fy, vis[1]), iny)
+                    by = wp.min(wp.max(by, neary), fy)
+                else:
+                    fy = wp.max(wp.min(fy, vis[1]), iny)
+                    by = wp.max(wp.min(by, neary), fy)
+                tey = (grid_plane(bmin[1], hv[1], fy + ey) - wp.where(fy == lasty, oly, oey)) * vy
+                tly = INF
+                if by != fy:
+                    tly = (grid_plane(bmin[1], hv[1], by + ey) - oly) * vy
+                fz = hiz
+                bz = loz
+                nearz = clo[2]
+                if sz < 0:
+                    fz = loz
+                    bz = hiz
+                    nearz = chi[2] - 1
+                if kb == 2:
+                    fz = inz
+                if sz > 0:
+                    fz = wp.min(wp.max(fz, vis[2]), inz)
+                    bz = wp.min(wp.max(bz, nearz), fz)
+                else:
+                    fz = wp.max(wp.min(fz, vis[2]), inz)
+                    bz = wp.max(wp.min(bz, nearz), fz)
+                tez = (grid_plane(bmin[2], hv[2], fz + ez) - wp.where(fz == lastz, olz, oez)) * vz
+                tlz = INF
+                if bz != fz:
+                    tlz = (grid_plane(bmin[2], hv[2], bz + ez) - olz) * vz
             else:
-                cand = index_range((fp[k] - info.bmin[k]) * info.g[k], l4[k], h4[k] - 1)
-            if pos[k] != 0:
-                v[k] = wp.max(v[k], cand)  # never step back
-            else:
-                v[k] = wp.min(v[k], cand)
-            if v[k] < 0 or v[k] >= info.vres[k]:
-                out = True
-        if out:
+                # the next face comes before the cube has left the voxel behind the last one: the
+                # supercover state at the voxel just visited, that voxel behind pending until t0
+                fx = vis[0]
+                bx = vis[0]
+                tlx = INF
+                fy = vis[1]
+                by = vis[1]
+                tly = INF
+                fz = vis[2]
+                bz = vis[2]
+                tlz = INF
+                if kh == 0 and t0 > -INF:
+                    bx = fx - sx
+                    tlx = t0
+                elif kh == 1 and t0 > -INF:
+                    by = fy - sy
+                    tly = t0
+                elif kh == 2 and t0 > -INF:
+                    bz = fz - sz
+                    tlz = t0
+                tex = (grid_plane(bmin[0], hv[0], fx + ex) - wp.where(fx == lastx, olx, oex)) * vx
+                tey = (grid_plane(bmin[1], hv[1], fy + ey) - wp.where(fy == lasty, oly, oey)) * vy
+                tez = (grid_plane(bmin[2], hv[2], fz + ez) - wp.where(fz == lastz, olz, oez)) * vz
+            hop = False
+            tpend = INF
+            multi = False
+            continue
+        # supercover mode: next event, the cube entering a new voxel on the earliest axis
+        te = float(0.0)
+        if tex <= tey and tex <= tez:
+            te = tex
+        elif tey <= tez:
+            te = tey
+        else:
+            te = tez
+        if best_t <= te:
             break
-    best.cost += steps
-    if best.prim < 0:
-        best.t = wp.inf
+        if tpend < te:
+            # the cube lies in the single voxel f, visited last: back to hops from tpend on
+            hop = True
+            t0 = tpend
+            kh = kpend
+            vis = wp.vec3i(fx, fy, fz)
+            continue
+        if tpend < INF:
+            # the voxel left behind by the last step is still touched: the full state
+            bx = fx
+            by = fy
+            bz = fz
+            tlx = INF
+            tly = INF
+            tlz = INF
+            if kpend == 0:
+                bx = fx - sx
+                tlx = tpend
+            elif kpend == 1:
+                by = fy - sy
+                tly = tpend
+            else:
+                bz = fz - sz
+                tlz = tpend
+            tpend = INF
+        # general path: rear cells the cube has left (strictly) before te
+        while bx != fx and tlx < te:
+            bx += sx
+            tlx = INF
+            if bx != fx:
+                tlx = (grid_plane(bmin[0], hv[0], bx + ex) - olx) * vx
+        while by != fy and tly < te:
+            by += sy
+            tly = INF
+            if by != fy:
+                tly = (grid_plane(bmin[1], hv[1], by + ey) - oly) * vy
+        while bz != fz and tlz < te:
+            bz += sz
+            tlz = INF
+            if bz != fz:
+                tlz = (grid_plane(bmin[2], hv[2], bz + ez) - olz) * vz
+        if bx == fx and by == fy and bz == fz and not hopped:
+            # the start cube straddled voxel planes and now lies in one voxel (all voxels it touched
+            # are visited): hops from here, from the box of that voxel's cell. (After a hop the
+            # fronts may only be covered, not visited: there the fast state below leads back.)
+            hop = True
+            t0 = -INF
+            vis = wp.vec3i(fx, fy, fz)
+            need_visit = True
+            multi = False
+            continue
+        # the new cells: the new front slab times the current ranges of the other two axes
+        if tex == te:
+            if fx == lastx:
+                break
+            single = bx == fx
+            fx += sx
+            if fx == lastx:
+                tex = (grid_plane(bmin[0], hv[0], fx + ex) - olx) * vx
+            else:
+                tex = (grid_plane(bmin[0], hv[0], fx + ex) - oex) * vx
+            if single:
+                tlx = te + dlx
+            x0 = fx
+            x1 = fx
+            y0 = wp.min(fy, by)
+            y1 = wp.max(fy, by)
+            z0 = wp.min(fz, bz)
+            z1 = wp.max(fz, bz)
+            if single and by == fy and bz == fz:
+                tpend = tlx
+                kpend = 0
+        elif tey == te:
+            if fy == lasty:
+                break
+            single = by == fy
+            fy += sy
+            if fy == lasty:
+                tey = (grid_plane(bmin[1], hv[1], fy + ey) - oly) * vy
+            else:
+                tey = (grid_plane(bmin[1], hv[1], fy + ey) - oey) * vy
+            if single:
+                tly = te + dly
+            x0 = wp.min(fx, bx)
+            x1 = wp.max(fx, bx)
+            y0 = fy
+            y1 = fy
+            z0 = wp.min(fz, bz)
+            z1 = wp.max(fz, bz)
+            if single and bx == fx and bz == fz:
+                tpend = tly
+                kpend = 1
+        else:
+            if fz == lastz:
+                break
+            single = bz == fz
+            fz += sz
+            if fz == lastz:
+                tez = (grid_plane(bmin[2], hv[2], fz + ez) - olz) * vz
+            else:
+                tez = (grid_plane(bmin[2], hv[2], fz + ez) - oez) * vz
+            if single:
+                tlz = te + dlz
+            x0 = wp.min(fx, bx)
+            x1 = wp.max(fx, bx)
+            y0 = wp.min(fy, by)
+            y1 = wp.max(fy, by)
+            z0 = fz
+            z1 = fz
+            if single and bx == fx and by == fy:
+                tpend = tlz
+                kpend = 2
+        x = x0
+        y = y0
+        z = z0
+        multi = x0 != x1 or y0 != y1 or z0 != z1
+        vis = wp.vec3i(x, y, z)
+        need_visit = True
+
+    best.cost = cost
+    best.tests = tests
+    if best_p >= 0:
+        best.t = best_t
+        best.prim = best_p
+        best.u = best_u
+        best.v = best_v
     return best
 
 
 @wp.func
-def irregular_grid_closest_hit(grid: IrregularGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return irregular_grid_query(grid, make_ray(o, d), tmin, tmax, 0)
+def irregular_grid_scaled(g: IrregularGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, any_hit: int) -> Hit:
+    """The query on d rescaled by an exact power of two (max |d| in [1, 2); geometry.direction_scale)
+    and t scaled back: bit-identical for ordinary directions, and a direction like (0, 0, 1e-30) from
+    a user kernel is not mistaken for a zero one. (The library's trace kernel rescales already; then
+    the scale is 1.)"""
+    s = direction_scale(d)
+    h = irregular_grid_query(g, make_ray(o, d * s), tmin / s, tmax / s, any_hit)
+    h.t = h.t * s
+    return h
 
 
 @wp.func
-def irregular_grid_any_hit(grid: IrregularGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return irregular_grid_query(grid, make_ray(o, d), tmin, tmax, 1)
+def irregular_grid_closest_hit(g: IrregularGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    return irregular_grid_scaled(g, o, d, tmin, tmax, 0)
+
+
+@wp.func
+def irregular_grid_any_hit(g: IrregularGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    return irregular_grid_scaled(g, o, d, tmin, tmax, 1)

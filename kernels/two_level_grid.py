@@ -1,6 +1,7 @@
 """Two-level grid (Kalojanov, Billeter, Slusallek 2011): a coarse uniform top grid whose non-empty
 cells each hold their own dense block of leaves, built by sorting (primitive, cell) pairs, and
-traversed by a nested 3D-DDA. Build kernels and traversal side by side.
+traversed by a nested, conservative 3D-DDA (the walks of uniform_grid: every cell that the ray
+widened by its rounding error touches). Build kernels and traversal side by side.
 
 Layout: top_cells[c] = (first leaf, rx | ry << 8 | rz << 16) -- res 0 marks an empty top cell with
 no leaves; a top cell's leaves are a dense rx*ry*rz block (x fastest) in the global leaf array;
@@ -8,8 +9,9 @@ leaf_offsets (L + 1 ints, CSR) give each leaf's range in refs (primitive ids, as
 
 import warp as wp
 
-from .geometry import (Hit, Ray, Triangles, dda_axis, empty_hit, grid_box, grid_coord, grid_plane, intersect_triangle,
+from .geometry import (INF, Hit, Ray, Triangles, direction_scale, empty_hit, grid_box, grid_plane, intersect_triangle,
                        make_ray, ray_box, ray_valid, triangle_box_overlap)
+from .uniform_grid import all_triangles, fat_axis, fat_radius, sweep_too_wide
 
 # bbox -> cell range padding, in cell units: a triangle touching a cell plane goes to both sides,
 # so the rounding of the range never drops a cell that the traversal may put the hit point in
@@ -316,12 +318,13 @@ def emit_leaf_pairs(
 
 @wp.func
 def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
-    """Outer 3D-DDA over top cells; in a non-empty top cell, an inner 3D-DDA over its leaves on the
-    top cell's [t_enter, t_exit]. A hit is never thrown away, but the walk stops only once the best
-    hit lies before the current leaf's exit (deferred acceptance: a nearer hit can sit in a later
-    leaf when a triangle crosses the boundary). Per-axis state is kept in scalars and the
-    next-plane t is recomputed from integer plane indices, so rounding never accumulates. Step
-    directions come from the sign of inv_d (a -0.0 component has inv_d = +BIG_INV)."""
+    """Conservative nested 3D-DDA (see uniform_grid.FAT_REL): the outer walk visits every top cell
+    that the ray widened to a cube of half-size rho touches, and in each non-empty one an inner walk
+    visits every leaf the cube touches from the time the cube reached the top cell. A hit never
+    ends a walk early: the inner walk stops once its next leaf entry time is >= the best t, the outer
+    once its next top cell entry time is (entry times are lower bounds, so no nearer hit is left
+    behind). Planes are recomputed from integer indices (grid_plane), never accumulated; sides come
+    from the sign of inv_d (a -0.0 component has inv_d = +BIG_INV)."""
     best = empty_hit()
     if not ray_valid(ray) or not (tmin <= tmax):
         return best
@@ -331,102 +334,72 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
     dy = h.dims[1]
     dz = h.dims[2]
     ghi = wp.vec3(grid_plane(org[0], cs[0], dx), grid_plane(org[1], cs[1], dy), grid_plane(org[2], cs[2], dz))
-    span = ray_box(ray, org, ghi, tmin, tmax)
+    rho = fat_radius(ray.o, org, ghi)
+    fat = wp.vec3(rho, rho, rho)
+    span = ray_box(ray, org - fat, ghi + fat, tmin, tmax)
     if not (span[0] <= span[1]):
         return best
-    t1 = span[1]
-    ox = ray.o[0]
-    oy = ray.o[1]
-    oz = ray.o[2]
     vx = ray.inv_d[0]
     vy = ray.inv_d[1]
     vz = ray.inv_d[2]
     icx = 1.0 / cs[0]
     icy = 1.0 / cs[1]
     icz = 1.0 / cs[2]
+    if sweep_too_wide(rho, wp.vec3(icx, icy, icz), h.dims):
+        return all_triangles(h.tris, ray, tmin, tmax, any_hit)
     p = ray.o + span[0] * ray.d
-    ix = grid_coord(org[0], cs[0], icx, dx, p[0])
-    iy = grid_coord(org[1], cs[1], icy, dy, p[1])
-    iz = grid_coord(org[2], cs[2], icz, dz, p[2])
-    sx, nx, tnx = dda_axis(org[0], cs[0], ix, ox, vx)
-    sy, ny, tny = dda_axis(org[1], cs[1], iy, oy, vy)
-    sz, nz, tnz = dda_axis(org[2], cs[2], iz, oz, vz)
-    c = (iz * dy + iy) * dx + ix
+    sx, ex, lastx, fx, bx, oex, olx, tex, tlx = fat_axis(org[0], cs[0], icx, dx, p[0], ray.o[0], vx, rho)
+    sy, ey, lasty, fy, by, oey, oly, tey, tly = fat_axis(org[1], cs[1], icy, dy, p[1], ray.o[1], vy, rho)
+    sz, ez, lastz, fz, bz, oez, olz, tez, tlz = fat_axis(org[2], cs[2], icz, dz, p[2], ray.o[2], vz, rho)
+    dlx = 2.0 * rho * wp.abs(vx)
+    dly = 2.0 * rho * wp.abs(vy)
+    dlz = 2.0 * rho * wp.abs(vz)
+    strx = sx
+    stry = sy * dx
+    strz = sz * dx * dy
+    x0 = wp.min(fx, bx)
+    x1 = wp.max(fx, bx)
+    y0 = wp.min(fy, by)
+    y1 = wp.max(fy, by)
+    z0 = wp.min(fz, bz)
+    z1 = wp.max(fz, bz)
+    x = x0
+    y = y0
+    z = z0
+    c = (z * dy + y) * dx + x
+    multi = x0 != x1 or y0 != y1 or z0 != z1
+    tpend = float(INF)  # INF: the general state; else the fast state (see uniform_grid)
+    if not multi:
+        tpend = -INF
+    kpend = int(0)
+    t_act = span[0]  # when the cube reached the top cells of the current block
 
     best_t = tmax  # search bound; a hit shortens it
     best_p = int(-1)
     best_u = float(0.0)
     best_v = float(0.0)
     cost = int(0)
+    tests = int(0)
     tris = h.tris
     refs = h.refs
     offs = h.leaf_offsets
     top_cells = h.top_cells
-    t_enter = span[0]
     done = bool(False)
     steps = int(0)
     max_steps = dx + dy + dz + 3
     while steps < max_steps:
-        steps += 1
         cost += 1
-        t_exit = wp.min(wp.min(tnx, tny), wp.min(tnz, t1))
         tc = top_cells[c]
         if tc[1] != 0:
-            rx = tc[1] & 255
-            ry = (tc[1] >> 8) & 255
-            rz = (tc[1] >> 16) & 255
-            # a 1x1x1 top cell (common where few refs) needs no inner DDA: its single leaf is
-            # left at the top cell's exit (next-plane t's = t_exit end the leaf loop at once)
-            leaf = tc[0]
-            lx = int(0)
-            ly = int(0)
-            lz = int(0)
-            lsx = int(1)
-            lsy = int(1)
-            lsz = int(1)
-            lnx = int(1)
-            lny = int(1)
-            lnz = int(1)
-            ltx = t_exit
-            lty = t_exit
-            ltz = t_exit
-            tlo = org
-            ls = cs
-            if tc[1] != SINGLE_LEAF:
-                tlo, thi = cell_box(org, cs, wp.vec3i(ix, iy, iz))
-                ls = leaf_size(cs, wp.vec3i(rx, ry, rz))
-                q = ray.o + t_enter * ray.d
-                lx = grid_coord(tlo[0], ls[0], float(rx) * icx, rx, q[0])
-                ly = grid_coord(tlo[1], ls[1], float(ry) * icy, ry, q[1])
-                lz = grid_coord(tlo[2], ls[2], float(rz) * icz, rz, q[2])
-                lnx = lx + 1
-                if vx < 0.0:
-                    lsx = -1
-                    lnx = lx
-                lny = ly + 1
-                if vy < 0.0:
-                    lsy = -1
-                    lny = ly
-                lnz = lz + 1
-                if vz < 0.0:
-                    lsz = -1
-                    lnz = lz
-                ltx = (grid_plane(tlo[0], ls[0], lnx) - ox) * vx
-                lty = (grid_plane(tlo[1], ls[1], lny) - oy) * vy
-                ltz = (grid_plane(tlo[2], ls[2], lnz) - oz) * vz
-                leaf = tc[0] + (lz * ry + ly) * rx + lx
-            lsteps = int(0)
-            lmax = rx + ry + rz + 3
-            while lsteps < lmax:
-                lsteps += 1
-                cost += 1
-                j = offs[leaf]
-                e = offs[leaf + 1]
+            if tc[1] == SINGLE_LEAF:
+                # a 1x1x1 top cell (common where few refs): its one leaf, no inner walk
+                j = offs[tc[0]]
+                e = offs[tc[0] + 1]
                 while j < e:
                     prim = refs[j]
                     j += 1
                     r = intersect_triangle(tris, ray, prim, tmin, best_t)
-                    cost += 1
+                    tests += 1
                     if r[0] < best_t:
                         best_t = r[0]
                         best_u = r[1]
@@ -435,63 +408,392 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
                         if any_hit != 0:
                             done = True
                             break
-                if done:
-                    break
-                if ltx <= lty and ltx <= ltz:
-                    if best_t <= ltx or ltx >= t_exit:
+            else:
+                rx = tc[1] & 255
+                ry = (tc[1] >> 8) & 255
+                rz = (tc[1] >> 16) & 255
+                # this top cell (the front cells in the fast state, the odometer in a block)
+                cur = wp.vec3i(wp.where(multi, x, fx), wp.where(multi, y, fy), wp.where(multi, z, fz))
+                tlo, thi = cell_box(org, cs, cur)
+                ls = leaf_size(cs, wp.vec3i(rx, ry, rz))
+                ilx = float(rx) * icx
+                ily = float(ry) * icy
+                ilz = float(rz) * icz
+                q = ray.o + t_act * ray.d
+                lsx, lex, llastx, lfx, lbx, loex, lolx, ltex, ltlx = fat_axis(tlo[0], ls[0], ilx, rx, q[0],
+                                                                                 ray.o[0], vx, rho)
+                lsy, ley, llasty, lfy, lby, loey, loly, ltey, ltly = fat_axis(tlo[1], ls[1], ily, ry, q[1],
+                                                                                 ray.o[1], vy, rho)
+                lsz, lez, llastz, lfz, lbz, loez, lolz, ltez, ltlz = fat_axis(tlo[2], ls[2], ilz, rz, q[2],
+                                                                                 ray.o[2], vz, rho)
+                ldlx = 2.0 * rho * wp.abs(vx)
+                ldly = 2.0 * rho * wp.abs(vy)
+                ldlz = 2.0 * rho * wp.abs(vz)
+                lstrx = lsx
+                lstry = lsy * rx
+                lstrz = lsz * rx * ry
+                lx0 = wp.min(lfx, lbx)
+                lx1 = wp.max(lfx, lbx)
+                ly0 = wp.min(lfy, lby)
+                ly1 = wp.max(lfy, lby)
+                lz0 = wp.min(lfz, lbz)
+                lz1 = wp.max(lfz, lbz)
+                lx = lx0
+                ly = ly0
+                lz = lz0
+                lc = (lz * ry + ly) * rx + lx
+                lmulti = lx0 != lx1 or ly0 != ly1 or lz0 != lz1
+                ltpend = float(INF)  # INF: the general state; else the fast state (see uniform_grid)
+                if not lmulti:
+                    ltpend = -INF
+                lkpend = int(0)
+                lsteps = int(0)
+                lmax = rx + ry + rz + 3
+                while lsteps < lmax:
+                    cost += 1
+                    leaf = tc[0] + lc
+                    j = offs[leaf]
+                    e = offs[leaf + 1]
+                    while j < e:
+                        prim = refs[j]
+                        j += 1
+                        r = intersect_triangle(tris, ray, prim, tmin, best_t)
+                        tests += 1
+                        if r[0] < best_t:
+                            best_t = r[0]
+                            best_u = r[1]
+                            best_v = r[2]
+                            best_p = prim
+                            if any_hit != 0:
+                                done = True
+                                break
+                    if done:
                         break
-                    lx += lsx
-                    if lx < 0 or lx >= rx:
-                        break
-                    lnx += lsx
-                    ltx = (grid_plane(tlo[0], ls[0], lnx) - ox) * vx
-                    leaf += lsx
-                elif lty <= ltz:
-                    if best_t <= lty or lty >= t_exit:
-                        break
-                    ly += lsy
-                    if ly < 0 or ly >= ry:
-                        break
-                    lny += lsy
-                    lty = (grid_plane(tlo[1], ls[1], lny) - oy) * vy
-                    leaf += lsy * rx
-                else:
-                    if best_t <= ltz or ltz >= t_exit:
-                        break
-                    lz += lsz
-                    if lz < 0 or lz >= rz:
-                        break
-                    lnz += lsz
-                    ltz = (grid_plane(tlo[2], ls[2], lnz) - oz) * vz
-                    leaf += lsz * rx * ry
+                    if lmulti:
+                        # the rest of the block (odometer, x fastest)
+                        if lx < lx1:
+                            lx += 1
+                            lc += 1
+                            continue
+                        if ly < ly1 or lz < lz1:
+                            lx = lx0
+                            if ly < ly1:
+                                ly += 1
+                            else:
+                                ly = ly0
+                                lz += 1
+                            lc = (lz * ry + ly) * rx + lx
+                            continue
+                    lsteps += 1
+                    # next leaf event; the inner walk ends when the cube leaves the top cell
+                    tel = float(0.0)
+                    if ltex <= ltey and ltex <= ltez:
+                        tel = ltex
+                        if best_t <= tel:
+                            break
+                        if ltpend < tel:
+                            # one cell before and after (the cell left behind is gone): a plain 3D-DDA step
+                            if lfx == llastx:
+                                break  # the cube has left the grid
+                            lfx += lsx
+                            lc += lstrx
+                            ltex = (grid_plane(tlo[0], ls[0], lfx + lex) - wp.where(lfx == llastx, lolx, loex)) * vx
+                            ltpend = tel + ldlx
+                            lkpend = 0
+                            continue
+                    elif ltey <= ltez:
+                        tel = ltey
+                        if best_t <= tel:
+                            break
+                        if ltpend < tel:
+                            if lfy == llasty:
+                                break
+                            lfy += lsy
+                            lc += lstry
+                            ltey = (grid_plane(tlo[1], ls[1], lfy + ley) - wp.where(lfy == llasty, loly, loey)) * vy
+                            ltpend = tel + ldly
+                            lkpend = 1
+                            continue
+                    else:
+                        tel = ltez
+                        if best_t <= tel:
+                            break
+                        if ltpend < tel:
+                            if lfz == llastz:
+                                break
+                            lfz += lsz
+                            lc += lstrz
+                            ltez = (grid_plane(tlo[2], ls[2], lfz + lez) - wp.where(lfz == llastz, lolz, loez)) * vz
+                            ltpend = tel + ldlz
+                            lkpend = 2
+                            continue
+                    if ltpend < INF:
+                        # the cell left behind by the last step is still touched: the full state
+                        lbx = lfx
+                        lby = lfy
+                        lbz = lfz
+                        ltlx = INF
+                        ltly = INF
+                        ltlz = INF
+                        if lkpend == 0:
+                            lbx = lfx - lsx
+                            ltlx = ltpend
+                        elif lkpend == 1:
+                            lby = lfy - lsy
+                            ltly = ltpend
+                        else:
+                            lbz = lfz - lsz
+                            ltlz = ltpend
+                        ltpend = INF
+                    # general path: rear cells the cube has left (strictly) before te
+                    while lbx != lfx and ltlx < tel:
+                        lbx += lsx
+                        ltlx = INF
+                        if lbx != lfx:
+                            ltlx = (grid_plane(tlo[0], ls[0], lbx + lex) - lolx) * vx
+                    while lby != lfy and ltly < tel:
+                        lby += lsy
+                        ltly = INF
+                        if lby != lfy:
+                            ltly = (grid_plane(tlo[1], ls[1], lby + ley) - loly) * vy
+                    while lbz != lfz and ltlz < tel:
+                        lbz += lsz
+                        ltlz = INF
+                        if lbz != lfz:
+                            ltlz = (grid_plane(tlo[2], ls[2], lbz + lez) - lolz) * vz
+                    # the new cells: the new front slab times the current ranges of the other two axes
+                    if ltex == tel:
+                        if lfx == llastx:
+                            break
+                        single = lbx == lfx
+                        lfx += lsx
+                        if lfx == llastx:
+                            ltex = (grid_plane(tlo[0], ls[0], lfx + lex) - lolx) * vx
+                        else:
+                            ltex = (grid_plane(tlo[0], ls[0], lfx + lex) - loex) * vx
+                        if single:
+                            ltlx = tel + ldlx
+                        lx0 = lfx
+                        lx1 = lfx
+                        ly0 = wp.min(lfy, lby)
+                        ly1 = wp.max(lfy, lby)
+                        lz0 = wp.min(lfz, lbz)
+                        lz1 = wp.max(lfz, lbz)
+                        if single and lby == lfy and lbz == lfz:
+                            ltpend = ltlx
+                            lkpend = 0
+                    elif ltey == tel:
+                        if lfy == llasty:
+                            break
+                        single = lby == lfy
+                        lfy += lsy
+                        if lfy == llasty:
+                            ltey = (grid_plane(tlo[1], ls[1], lfy + ley) - loly) * vy
+                        else:
+                            ltey = (grid_plane(tlo[1], ls[1], lfy + ley) - loey) * vy
+                        if single:
+                            ltly = tel + ldly
+                        lx0 = wp.min(lfx, lbx)
+                        lx1 = wp.max(lfx, lbx)
+                        ly0 = lfy
+                        ly1 = lfy
+                        lz0 = wp.min(lfz, lbz)
+                        lz1 = wp.max(lfz, lbz)
+                        if single and lbx == lfx and lbz == lfz:
+                            ltpend = ltly
+                            lkpend = 1
+                    else:
+                        if lfz == llastz:
+                            break
+                        single = lbz == lfz
+                        lfz += lsz
+                        if lfz == llastz:
+                            ltez = (grid_plane(tlo[2], ls[2], lfz + lez) - lolz) * vz
+                        else:
+                            ltez = (grid_plane(tlo[2], ls[2], lfz + lez) - loez) * vz
+                        if single:
+                            ltlz = tel + ldlz
+                        lx0 = wp.min(lfx, lbx)
+                        lx1 = wp.max(lfx, lbx)
+                        ly0 = wp.min(lfy, lby)
+                        ly1 = wp.max(lfy, lby)
+                        lz0 = lfz
+                        lz1 = lfz
+                        if single and lbx == lfx and lby == lfy:
+                            ltpend = ltlz
+                            lkpend = 2
+                    lx = lx0
+                    ly = ly0
+                    lz = lz0
+                    lc = (lz * ry + ly) * rx + lx
+                    lmulti = lx0 != lx1 or ly0 != ly1 or lz0 != lz1
             if done:
                 break
-        if best_t <= t_exit or t_exit >= t1:
-            break
-        t_enter = wp.max(t_enter, t_exit)  # monotone
-        if tnx <= tny and tnx <= tnz:
-            ix += sx
-            if ix < 0 or ix >= dx:
+        if multi:
+            # the rest of the block (odometer, x fastest)
+            if x < x1:
+                x += 1
+                c += 1
+                continue
+            if y < y1 or z < z1:
+                x = x0
+                if y < y1:
+                    y += 1
+                else:
+                    y = y0
+                    z += 1
+                c = (z * dy + y) * dx + x
+                continue
+        steps += 1
+        # next top cell event
+        te = float(0.0)
+        if tex <= tey and tex <= tez:
+            te = tex
+            if best_t <= te:
                 break
-            nx += sx
-            tnx = (grid_plane(org[0], cs[0], nx) - ox) * vx
-            c += sx
-        elif tny <= tnz:
-            iy += sy
-            if iy < 0 or iy >= dy:
+            if tpend < te:
+                # one cell before and after (the cell left behind is gone): a plain 3D-DDA step
+                if fx == lastx:
+                    break  # the cube has left the grid
+                fx += sx
+                c += strx
+                tex = (grid_plane(org[0], cs[0], fx + ex) - wp.where(fx == lastx, olx, oex)) * vx
+                tpend = te + dlx
+                kpend = 0
+                t_act = te
+                continue
+        elif tey <= tez:
+            te = tey
+            if best_t <= te:
                 break
-            ny += sy
-            tny = (grid_plane(org[1], cs[1], ny) - oy) * vy
-            c += sy * dx
+            if tpend < te:
+                if fy == lasty:
+                    break
+                fy += sy
+                c += stry
+                tey = (grid_plane(org[1], cs[1], fy + ey) - wp.where(fy == lasty, oly, oey)) * vy
+                tpend = te + dly
+                kpend = 1
+                t_act = te
+                continue
         else:
-            iz += sz
-            if iz < 0 or iz >= dz:
+            te = tez
+            if best_t <= te:
                 break
-            nz += sz
-            tnz = (grid_plane(org[2], cs[2], nz) - oz) * vz
-            c += sz * dx * dy
+            if tpend < te:
+                if fz == lastz:
+                    break
+                fz += sz
+                c += strz
+                tez = (grid_plane(org[2], cs[2], fz + ez) - wp.where(fz == lastz, olz, oez)) * vz
+                tpend = te + dlz
+                kpend = 2
+                t_act = te
+                continue
+        if tpend < INF:
+            # the cell left behind by the last step is still touched: the full state
+            bx = fx
+            by = fy
+            bz = fz
+            tlx = INF
+            tly = INF
+            tlz = INF
+            if kpend == 0:
+                bx = fx - sx
+                tlx = tpend
+            elif kpend == 1:
+                by = fy - sy
+                tly = tpend
+            else:
+                bz = fz - sz
+                tlz = tpend
+            tpend = INF
+        # general path: rear cells the cube has left (strictly) before te
+        while bx != fx and tlx < te:
+            bx += sx
+            tlx = INF
+            if bx != fx:
+                tlx = (grid_plane(org[0], cs[0], bx + ex) - olx) * vx
+        while by != fy and tly < te:
+            by += sy
+            tly = INF
+            if by != fy:
+                tly = (grid_plane(org[1], cs[1], by + ey) - oly) * vy
+        while bz != fz and tlz < te:
+            bz += sz
+            tlz = INF
+            if bz != fz:
+                tlz = (grid_plane(org[2], cs[2], bz + ez) - olz) * vz
+        # the new cells: the new front slab times the current ranges of the other two axes
+        if tex == te:
+            if fx == lastx:
+                break
+            single = bx == fx
+            fx += sx
+            if fx == lastx:
+                tex = (grid_plane(org[0], cs[0], fx + ex) - olx) * vx
+            else:
+                tex = (grid_plane(org[0], cs[0], fx + ex) - oex) * vx
+            if single:
+                tlx = te + dlx
+            x0 = fx
+            x1 = fx
+            y0 = wp.min(fy, by)
+            y1 = wp.max(fy, by)
+            z0 = wp.min(fz, bz)
+            z1 = wp.max(fz, bz)
+            if single and by == fy and bz == fz:
+                tpend = tlx
+                kpend = 0
+        elif tey == te:
+            if fy == lasty:
+                break
+            single = by == fy
+            fy += sy
+            if fy == lasty:
+                tey = (grid_plane(org[1], cs[1], fy + ey) - oly) * vy
+            else:
+                tey = (grid_plane(org[1], cs[1], fy + ey) - oey) * vy
+            if single:
+                tly = te + dly
+            x0 = wp.min(fx, bx)
+            x1 = wp.max(fx, bx)
+            y0 = fy
+            y1 = fy
+            z0 = wp.min(fz, bz)
+            z1 = wp.max(fz, bz)
+            if single and bx == fx and bz == fz:
+                tpend = tly
+                kpend = 1
+        else:
+            if fz == lastz:
+                break
+            single = bz == fz
+            fz += sz
+            if fz == lastz:
+                tez = (grid_plane(org[2], cs[2], fz + ez) - olz) * vz
+            else:
+                tez = (grid_plane(org[2], cs[2], fz + ez) - oez) * vz
+            if single:
+                tlz = te + dlz
+            x0 = wp.min(fx, bx)
+            x1 = wp.max(fx, bx)
+            y0 = wp.min(fy, by)
+            y1 = wp.max(fy, by)
+            z0 = fz
+            z1 = fz
+            if single and bx == fx and by == fy:
+                tpend = tlz
+                kpend = 2
+        x = x0
+        y = y0
+        z = z0
+        c = (z * dy + y) * dx + x
+        multi = x0 != x1 or y0 != y1 or z0 != z1
+        t_act = te
 
     best.cost = cost
+    best.tests = tests
     if best_p >= 0:
         best.t = best_t
         best.prim = best_p
@@ -501,10 +803,22 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
 
 
 @wp.func
-def two_level_grid_closest_hit(h: TwoLevelGridHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return two_level_grid_query(h, make_ray(o, d), tmin, tmax, 0)
+def two_level_grid_scaled(g: TwoLevelGridHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, any_hit: int) -> Hit:
+    """The query on d rescaled by an exact power of two (max |d| in [1, 2); geometry.direction_scale)
+    and t scaled back: bit-identical for ordinary directions, and a direction like (0, 0, 1e-30) from
+    a user kernel is not mistaken for a zero one. (The library's trace kernel rescales already; then
+    the scale is 1.)"""
+    s = direction_scale(d)
+    h = two_level_grid_query(g, make_ray(o, d * s), tmin / s, tmax / s, any_hit)
+    h.t = h.t * s
+    return h
 
 
 @wp.func
-def two_level_grid_any_hit(h: TwoLevelGridHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return two_level_grid_query(h, make_ray(o, d), tmin, tmax, 1)
+def two_level_grid_closest_hit(g: TwoLevelGridHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    return two_level_grid_scaled(g, o, d, tmin, tmax, 0)
+
+
+@wp.func
+def two_level_grid_any_hit(g: TwoLevelGridHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+    return two_level_grid_scaled(g, o, d, tmin, tmax, 1)

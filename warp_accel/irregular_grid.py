@@ -89,6 +89,47 @@ class IrregularGridAccel(Accel):
             "keep_stages": False,  # tests: numpy snapshots of cells/refs/map after every pass
         }
 
+    @classmethod
+    def variants(cls):
+        """Every option that changes which code runs or which cells and boxes the traversal meets:
+        precise (bbox-capped) expansion, no expansion (unexpanded boxes), no merging, the unflattened
+        and the compacted-octree voxel map, the 32-byte cell encoding."""
+        return [("default", {}), ("precise expansion", {"expansion_subset_only": False}),
+                ("expansion_passes=0", {"expansion_passes": 0}), ("merge_alpha=0", {"merge_alpha": 0.0}),
+                ("flatten=off", {"flatten": False}), ("flatten_span=1", {"flatten_span": 1}),
+                ("compress=off", {"compress": False})]
+
+    def planes(self, max_per_axis: int = 64):
+        """[x, y, z] float32 arrays: voxel planes as the traversal computes them (cell_plane =
+        geometry.grid_plane(bmin, h, k): bmin + float(k) * h, two float32 roundings): the top-level
+        planes (k a multiple of 2^S) and the faces of the (expanded) cell boxes, at most
+        max_per_axis per axis (evenly spread over the sorted set)."""
+        v = np.asarray(self._vres, np.int64)
+        h = np.array([self.info.h[k] for k in range(3)], np.float32)
+        lo, hi = self._cell_bounds()
+        out = []
+        for k in range(3):
+            top = np.arange(0, int(v[k]) + 1, 1 << int(self._shift))
+            if len(top) > max_per_axis // 2:
+                top = top[np.unique(np.linspace(0, len(top) - 1, max_per_axis // 2).round().astype(int))]
+            faces = np.unique(np.concatenate([lo[:, k], hi[:, k]]))
+            faces = np.setdiff1d(faces, top)
+            room = max_per_axis - len(top)
+            if len(faces) > room:
+                faces = faces[np.unique(np.linspace(0, len(faces) - 1, room).round().astype(int))]
+            idx = np.unique(np.concatenate([top, faces]))
+            out.append((self._bmin[k] + idx.astype(np.float32) * h[k]).astype(np.float32))
+        return out
+
+    def _cell_bounds(self):
+        """(lo, hi) integer voxel boxes of the final cells (either encoding)."""
+        if self.handle.compact:
+            w = self.arrays["cells"].numpy()[:-1]
+            lo = np.stack([w[:, 0] & 65535, (w[:, 0] >> 16) & 65535, w[:, 1] & 65535], 1)
+            hi = np.stack([(w[:, 1] >> 16) & 65535, w[:, 2] & 65535, (w[:, 2] >> 16) & 65535], 1)
+            return lo, hi
+        return self.arrays["cell_lo"].numpy()[:, :3], self.arrays["cell_hi"].numpy()[:, :3]
+
     def _check_params(self):
         super()._check_params()
         preset = self.param("preset")
@@ -205,9 +246,10 @@ class IrregularGridAccel(Accel):
             self.arrays["cell_hi"] = self._cell_hi
         self.stats["compressed"] = bool(compact)
         v = self._vres
-        # each step moves the voxel forward on at least one axis: the loop ends by itself,
-        # the cap only guards against a broken structure
-        h.max_steps = int(v[0] + v[1] + v[2] + 8)
+        # every step moves a front voxel forward on one axis or jumps (and a jump is followed by a
+        # step): the loop ends by itself, the cap only guards against a broken structure
+        h.max_steps = int(2 * (v[0] + v[1] + v[2]) + 8)
+        h.num_cells = int(self._num_cells)
         self.handle = h
         self.arrays["voxel_map"] = self._map
         self.arrays["refs"] = self._refs

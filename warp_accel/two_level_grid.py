@@ -38,6 +38,40 @@ class TwoLevelGridAccel(Accel):
             "max_memory_bytes": 4 * 2**30,
         }
 
+    @classmethod
+    def variants(cls):
+        """Every option that changes which code runs: the exact leaf test only changes the build (which
+        leaves reference a triangle), so it is the one variant besides the default."""
+        return [("default", {}), ("bbox leaves", {"exact_leaf_test": False})]
+
+    def planes(self, max_per_axis: int = 64):
+        """[x, y, z] float32 arrays: the top-level cell planes as the traversal computes them
+        (geometry.grid_plane: org + float(i) * cell_size, two float32 roundings), and the leaf planes
+        of up to a few non-empty top cells (grid_plane(top cell corner, cell_size / res, i)); at most
+        max_per_axis per axis."""
+        from .uniform_grid import grid_planes
+
+        org = np.array([self.handle.org[k] for k in range(3)], np.float32)
+        size = np.array([self.handle.cell_size[k] for k in range(3)], np.float32)
+        dims = [int(self.handle.dims[k]) for k in range(3)]
+        top = grid_planes(org, size, dims, max_per_axis // 2)
+        tc = self.arrays["top_cells"].numpy()
+        multi = np.flatnonzero((tc[:, 1] != 0) & (tc[:, 1] != (1 | (1 << 8) | (1 << 16))))
+        out = []
+        for k in range(3):
+            leaf = []
+            for cell in multi[np.linspace(0, len(multi) - 1, min(len(multi), 4)).astype(int)] if len(multi) else []:
+                ijk = (cell % dims[0], (cell // dims[0]) % dims[1], cell // (dims[0] * dims[1]))
+                r = (int(tc[cell, 1]) >> (8 * k)) & 255
+                corner = org[k] + np.float32(ijk[k]) * size[k]  # grid_plane(org, cs, i), float32
+                ls = size[k] / np.float32(r)  # leaf_size: cell_size / float(r), float32
+                leaf.append(corner + np.arange(r + 1).astype(np.float32) * ls)
+            p = np.unique(np.concatenate([top[k]] + leaf).astype(np.float32))
+            if len(p) > max_per_axis:
+                p = p[np.unique(np.linspace(0, len(p) - 1, max_per_axis).round().astype(int))]
+            out.append(p.astype(np.float32))
+        return out
+
     def _check_params(self):
         super()._check_params()
         for name in ("top_density", "leaf_density"):

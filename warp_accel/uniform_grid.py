@@ -37,6 +37,22 @@ def grid_resolution(extent, num_tris: int, density: float, max_resolution: int):
     return np.minimum(res, max_resolution)
 
 
+def grid_planes(origin, cell_size, res, max_per_axis=64):
+    """[x, y, z] float32 arrays: plane i of each axis = float32(origin) + float32(i) * float32(size),
+    rounded after the product and after the sum like geometry.grid_plane (the trace kernel compiles
+    without FMA contraction). A subset of at most max_per_axis indices per axis, ends included."""
+    out = []
+    for k in range(3):
+        n = int(res[k])
+        idx = np.arange(n + 1)
+        if n + 1 > max_per_axis:
+            idx = np.unique(np.linspace(0, n, max_per_axis).round().astype(np.int64))
+        o = np.float32(origin[k])
+        s = np.float32(cell_size[k])
+        out.append((o + idx.astype(np.float32) * s).astype(np.float32))
+    return out
+
+
 @register("uniform_grid")
 class UniformGridAccel(Accel):
     handle_type = K.UniformGrid
@@ -54,6 +70,17 @@ class UniformGridAccel(Accel):
             # per-ray direct-mapped cache of tested prim ids: 1-3% faster on the teapot and sponza
             "mailbox": True,
         }
+
+    @classmethod
+    def variants(cls):
+        """Every option that changes which traversal code runs: the per-ray mailbox."""
+        return [("default", {}), ("mailbox=off", {"mailbox": False})]
+
+    def planes(self, max_per_axis: int = 64):
+        """Cell planes per axis as the traversal computes them (geometry.grid_plane in float32:
+        lo + float(i) * cell_size, two roundings, no FMA), at most max_per_axis per axis (evenly
+        spread, both grid box faces included)."""
+        return grid_planes(self._lo, self._size, self._res, max_per_axis)
 
     def _check_params(self):
         super()._check_params()

@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python bench/benchmark.py --out out/demo
+	$(BIN)/python bench/benchmark.py --views 4 --no-variants --png --out out/demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests

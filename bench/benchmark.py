@@ -73,8 +73,6 @@ from warp_accel.parallel import default_threads  # noqa: E402
 INTERIOR_HINTS = ("sponza", "bathroom", "kitchen", "room")
 BRUTE_FORCE_MAX_TRIS = 3000
 # non-default traversals and builders measured as extra rows
-TRAVERSAL_VARIANTS = {"kdtree": ("stack", "restart"), "bvh": ("stackless", "ordered", "heap")}
-BUILDER_VARIANTS = {"bvh": ("median", "binned_sah", "sweep_sah")}
 
 
 def log(*a):
@@ -88,29 +86,12 @@ def make_hits(**fields):
 
 
 def variants_for(kind, with_variants):
-    """(label, params) rows of one kind."""
-    rows = [("default", {})]
+    """(label, params) rows of one kind: the variants the kind declares (Accel.variants(), the same
+    list the robustness suite runs) plus the fast triangle test."""
     if not with_variants or kind == "warp_mesh":
-        return rows
-    cls = wa.accel._REGISTRY[kind]
-    defaults = cls.defaults()
-    if "mailbox" in defaults:
-        rows.append((f"mailbox={'off' if defaults['mailbox'] else 'on'}", {"mailbox": not defaults["mailbox"]}))
-    if defaults.get("expansion_subset_only") is True:
-        rows.append(("precise expansion", {"expansion_subset_only": False}))
-    if kind in ("uniform_grid", "irregular_grid", "bvh") or kind == "brute_force":
-        rows.append(("fast tri test", {"triangle_test": "fast"}))
-    builders = BUILDER_VARIANTS.get(kind, (None,))
-    for builder in builders:
-        for traversal in TRAVERSAL_VARIANTS.get(kind, (None,)):
-            params = {}
-            if builder is not None and builder != defaults.get("builder"):
-                params["builder"] = builder
-            if traversal is not None and traversal != defaults.get("traversal"):
-                params["traversal"] = traversal
-            if params:
-                rows.append((" ".join(f"{k}={v}" for k, v in params.items()), params))
-    return rows
+        return [("default", {})]
+    rows = list(wa.accel._REGISTRY[kind].variants())
+    return rows + [("fast tri test", {"triangle_test": "fast"})]
 
 
 class RaySet:

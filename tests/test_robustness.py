@@ -338,3 +338,27 @@ def test_fuzz_lattice_scenes(kind, params):
         zero = ~d.any(axis=1)
         d[zero, 2] = 1.0
         assert_exact(scene, kind, params, o, d, label=f"seed {seed}")
+
+
+@pytest.fixture(scope="module")
+def room_scene():
+    from warp_accel.scenes.procedural import make_scene
+
+    return make_scene("room")
+
+
+@pytest.mark.parametrize("kind,params", VARIANTS)
+def test_camera_shadow_diffuse_rays_exact(kind, params, room_scene):
+    """The rays the benchmark times, from inside and from outside the room: camera (closest), shadow
+    (any-hit, finite tmax) and diffuse (closest) rays must equal brute force exactly as well."""
+    from warp_accel import rays
+
+    ref = build_cached(room_scene, "brute_force", "cpu", triangle_test=params.get("triangle_test", "watertight"))
+    for inside in (True, False):
+        o, d = rays.camera_rays(room_scene, 40, 30, inside=inside)
+        assert_exact(room_scene, kind, params, o, d, any_hit=False, label=f"camera inside={inside}")
+        h = ref.trace(o, d)
+        so, sd, st, _ = rays.shadow_rays(room_scene, h, o, d)
+        assert_exact(room_scene, kind, params, so, sd, 0.0, st, any_hit=True, label="shadow")
+        do, dd, _ = rays.diffuse_rays(room_scene, h, o, d, seed=1)
+        assert_exact(room_scene, kind, params, do, dd, any_hit=False, label="diffuse")

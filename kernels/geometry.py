@@ -163,6 +163,11 @@ def ray_valid(ray: Ray) -> bool:
 def ray_flag(o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> int:
     """0 for a valid ray; else the first problem: 1 origin NaN/inf, 2 direction NaN/inf, 3 zero
     direction, 4 NaN interval, 5 tmin > tmax, 6 tmin < 0 (messages in accel.RAY_FLAG_MESSAGES)."""
+    # fast path: a NaN or inf component makes the sum non-finite (a finite sum that overflows only
+    # sends the ray to the exact checks below, which then pass it)
+    x = o[0] + o[1] + o[2] + d[0] + d[1] + d[2]
+    if wp.abs(x) < INF and (d[0] != 0.0 or d[1] != 0.0 or d[2] != 0.0) and tmin <= tmax and tmin >= 0.0:
+        return 0
     for k in range(3):
         if not (wp.abs(o[k]) < INF):
             return 1

@@ -111,7 +111,9 @@ def make_trace_kernel(handle_type, closest_fn, any_fn):
         if i >= origins.shape[0]:
             return
         if validate != 0:
-            out_flags[i] = wp.int8(ray_flag(origins[i], directions[i], tmins[i], tmaxs[i]))
+            flag = ray_flag(origins[i], directions[i], tmins[i], tmaxs[i])
+            if flag != 0:  # flags start zeroed: the common case stores nothing
+                out_flags[i] = wp.int8(flag)
         # exact power-of-two rescale: identical results for ordinary directions, and directions whose
         # components are all tiny (e.g. (0, 0, 1e-30)) are not mistaken for zero
         s = direction_scale(directions[i])

@@ -138,3 +138,34 @@ def assert_finds_what_its_test_finds(scene, kind, params, origins, directions, t
                                  f"ray {i}: t={hits.t[i]!r} prim={hits.prim[i]} vs t={ref.t[i]!r} prim={ref.prim[i]}; "
                                  f"rays {idx[unexcused[:8]].tolist()}")
     return result
+
+
+# ------------------------------------------------------------------------ shared by the grid tests
+from warp_accel.kernels.geometry import grid_plane  # noqa: E402
+from warp_accel.scenes.procedural import box_mesh  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def plane_scene():
+    """A closed tessellated box around a small triangle soup: walls lie in cell planes of coarse grids."""
+    rng = np.random.default_rng(19)
+    bv, bf = box_mesh([0, 0, 0], [4, 4, 4], res=(4, 4, 4), inward=True)
+    c = 0.5 + 3.0 * rng.random((60, 1, 3))
+    tv = (c + (rng.random((60, 3, 3)) - 0.5) * 0.8).reshape(-1, 3)
+    v = np.concatenate([bv, tv])
+    f = np.concatenate([bf, len(bv) + np.arange(len(tv)).reshape(-1, 3)])
+    return wa.Scene(v.astype(np.float32), f.astype(np.int32), name="box_and_soup")
+
+
+@wp.kernel(module="unique", module_options={"fuse_fp": False})
+def _grid_planes_kernel(origin: float, size: float, idx: wp.array(dtype=int), out: wp.array(dtype=float)):
+    i = wp.tid()
+    out[i] = grid_plane(origin, size, idx[i])
+
+
+def warp_grid_planes(origin, size, idx):
+    """geometry.grid_plane evaluated by a Warp kernel without FMA contraction (as in the trace kernel)."""
+    idx = np.asarray(idx, np.int32)
+    out = wp.empty(len(idx), dtype=float)
+    wp.launch(_grid_planes_kernel, len(idx), [float(origin), float(size), wp.array(idx, dtype=int), out])
+    return out.numpy()

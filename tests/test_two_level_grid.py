@@ -361,123 +361,7 @@ def test_user_kernel_query():
 # interval ends at the hit must give exactly what brute force with the same triangle test gives
 # (conftest.assert_finds_what_its_test_finds: same hit/miss, same closest t, oracle-judged excuses).
 
-from conftest import assert_finds_what_its_test_finds, build_cached  # noqa: E402
-from warp_accel.scenes.procedural import box_mesh, icosphere  # noqa: E402
-from warp_accel.kernels.geometry import grid_plane  # noqa: E402
-
-ISSUE9_VARIANTS = [pytest.param(dict(p), id=n) for n, p in wa.accel._REGISTRY[KIND].variants()] + \
-    [pytest.param({"triangle_test": "fast"}, id="fast")]
-
-
-@pytest.fixture(scope="module")
-def tiny_sphere():
-    v, f = icosphere(4)
-    return wa.Scene((v * 1e-3).astype(np.float32), f.astype(np.int32), name="tiny_sphere4")
-
-
-@pytest.fixture(scope="module")
-def plane_scene():
-    """A closed tessellated box around a small triangle soup: walls lie in cell planes of coarse grids."""
-    rng = np.random.default_rng(19)
-    bv, bf = box_mesh([0, 0, 0], [4, 4, 4], res=(4, 4, 4), inward=True)
-    c = 0.5 + 3.0 * rng.random((60, 1, 3))
-    tv = (c + (rng.random((60, 3, 3)) - 0.5) * 0.8).reshape(-1, 3)
-    v = np.concatenate([bv, tv])
-    f = np.concatenate([bf, len(bv) + np.arange(len(tv)).reshape(-1, 3)])
-    return wa.Scene(v.astype(np.float32), f.astype(np.int32), name="box_and_soup")
-
-
-def far_view_rays(scene, n, distance, seed):
-    """Origins `distance` away from random points inside random triangles, aimed at them."""
-    rng = np.random.default_rng(seed)
-    tv = scene.tri_vertices.astype(np.float64)
-    pick = rng.integers(0, len(tv), n)
-    w = rng.dirichlet([1.0, 1.0, 1.0], n)
-    target = np.einsum("ij,ijk->ik", w, tv[pick])
-    d = rng.normal(size=(n, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    o = (target - distance * d).astype(np.float32)
-    return o, (target - o.astype(np.float64)).astype(np.float32)
-
-
-@pytest.mark.parametrize("params", ISSUE9_VARIANTS)
-def test_issue9_small_object_from_far(params, tiny_sphere):
-    """icosphere(4) of radius 1e-3 from 1e3 to 1e6 of its sizes away (before the fix, hits were
-    rejected in the cell where they lie and nearer hits in the next cell were missed)."""
-    for distance, seed in ((1.0, 1), (10.0, 2), (100.0, 4), (1000.0, 3)):
-        o, d = far_view_rays(tiny_sphere, 300, distance, seed)
-        hits = assert_finds_what_its_test_finds(tiny_sphere, KIND, params, o, d, label=f"distance {distance:g}")
-        assert hits.hit.mean() > 0.9  # the rays do aim at the object
-
-
-def plane_origin_rays(scene, planes, rng, n_per_plane=6):
-    """Origins exactly on each declared plane (the other coordinates random in the scene box, a third
-    of them on a plane of another axis too), half the directions lying in the plane (a zero component),
-    two axis-parallel in-plane directions per plane."""
-    lo, hi = scene.bounds
-    os, ds = [], []
-    for a in range(3):
-        for x in planes[a]:
-            o = rng.uniform(lo, hi, (n_per_plane, 3))
-            o[:, a] = x
-            b = (a + 1) % 3
-            o[::3, b] = rng.choice(planes[b], len(o[::3]))
-            d = rng.normal(size=(n_per_plane, 3))
-            d[: n_per_plane // 2, a] = 0.0
-            d[0] = 0.0
-            d[0, b] = 1.0
-            d[1] = 0.0
-            d[1, (a + 2) % 3] = -1.0
-            os.append(o)
-            ds.append(d)
-    return np.concatenate(os).astype(np.float32), np.concatenate(ds).astype(np.float32)
-
-
-@pytest.mark.parametrize("params", ISSUE9_VARIANTS)
-def test_issue9_origins_on_real_planes_in_plane_rays(params, plane_scene):
-    """Origins exactly on the cell planes the traversal computes (accel.planes()), rays lying in them,
-    closest and any-hit; then interval ends at the hit: tmax = t, nextafter(t), tmin = nextafter(t),
-    tmin == tmax."""
-    rng = np.random.default_rng(23)
-    accel = build_cached(plane_scene, KIND, "cpu", **params)
-    planes = accel.planes()
-    assert all(len(p) > 1 for p in planes)
-    o, d = plane_origin_rays(plane_scene, planes, rng)
-    hits = assert_finds_what_its_test_finds(plane_scene, KIND, params, o, d, label="on planes")
-    assert hits.hit.mean() > 0.5
-    m = hits.hit
-    o, d, th = o[m], d[m], hits.t[m]
-    up = np.nextafter(th, np.float32(np.inf))
-    for label, t0, t1 in (("tmax=t", 0.0, th), ("tmax=next(t)", 0.0, up), ("tmin=next(t)", up, np.inf),
-                          ("tmin=tmax", th, th)):
-        h = assert_finds_what_its_test_finds(plane_scene, KIND, params, o, d, t0, t1, label=label)
-        lo_ = np.broadcast_to(np.float32(t0), th.shape)
-        hi_ = np.broadcast_to(np.float32(t1), th.shape)
-        assert np.all((h.t[h.hit] >= lo_[h.hit]) & (h.t[h.hit] < hi_[h.hit])), label
-        if label == "tmin=tmax":
-            assert not h.hit.any()
-
-
-@pytest.mark.parametrize("params", ISSUE9_VARIANTS[:1])
-def test_issue9_origins_far_from_the_scene(params, plane_scene):
-    """Origins 1e4 scene sizes away, aimed into the scene (grid entry cell from a far start point)."""
-    o, d = far_view_rays(plane_scene, 400, 4e4, 5)
-    assert_finds_what_its_test_finds(plane_scene, KIND, params, o, d, label="1e4 sizes away")
-
-
-@wp.kernel(module="unique", module_options={"fuse_fp": False})
-def _grid_planes_kernel(origin: float, size: float, idx: wp.array(dtype=int), out: wp.array(dtype=float)):
-    i = wp.tid()
-    out[i] = grid_plane(origin, size, idx[i])
-
-
-def warp_planes(origin, size, idx):
-    """geometry.grid_plane evaluated by a Warp kernel without FMA contraction (as in the trace kernel)."""
-    idx = np.asarray(idx, np.int32)
-    out = wp.empty(len(idx), dtype=float)
-    wp.launch(_grid_planes_kernel, len(idx), [float(origin), float(size), wp.array(idx, dtype=int), out])
-    return out.numpy()
-
+from conftest import assert_finds_what_its_test_finds, build_cached, warp_grid_planes  # noqa: E402,F401
 
 def test_issue9_declared_planes_are_bit_exact():
     """planes() holds top-level planes grid_plane(org, cell_size, i) and leaf planes
@@ -488,13 +372,13 @@ def test_issue9_declared_planes_are_bit_exact():
     dims = [int(g.handle.dims[k]) for k in range(3)]
     top = g.arrays["top_cells"].numpy()
     for k, p in enumerate(g.planes(10**6)):
-        allowed = [warp_planes(org[k], size[k], np.arange(dims[k] + 1))]
+        allowed = [warp_grid_planes(org[k], size[k], np.arange(dims[k] + 1))]
         for cell in np.flatnonzero(top[:, 1] != 0):
             ijk = (cell % dims[0], (cell // dims[0]) % dims[1], cell // (dims[0] * dims[1]))
             r = (int(top[cell, 1]) >> (8 * k)) & 255
-            corner = warp_planes(org[k], size[k], [ijk[k]])[0]
+            corner = warp_grid_planes(org[k], size[k], [ijk[k]])[0]
             ls = np.float32(size[k]) / np.float32(r)  # leaf_size: cell_size / float(r)
-            allowed.append(warp_planes(corner, ls, np.arange(r + 1)))
+            allowed.append(warp_grid_planes(corner, ls, np.arange(r + 1)))
         assert np.isin(p, np.concatenate(allowed)).all()
         assert len(p) > dims[k]  # the leaf planes are declared too
 

@@ -674,7 +674,9 @@ def bench_scene_views(scene, args, device, embree):
     png = None
     if args.png and panels and args.out:
         v0 = views[0].sets["primary"]
-        vmax = float(np.percentile(np.concatenate([h.cost for _, h in panels]), 99))
+        # one scale for all rows, from the rows that count work (wp.Mesh and Embree report none)
+        counted = [np.asarray(h.cost, np.float64).ravel() for _, h in panels if np.asarray(h.cost).any()]
+        vmax = max(1.0, float(np.percentile(np.concatenate(counted), 99))) if counted else 1.0
         png = os.path.join(args.out, f"{safe(scene.name)}.png")
         write_png(png, [(lab, shade(scene, h, v0.d_np, args.width, args.height), heat(h.cost, vmax, args.width, args.height),
                          float(h.cost.mean())) for lab, h in panels], args.width, args.height, vmax)

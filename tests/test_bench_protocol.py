@@ -205,8 +205,9 @@ def test_no_embree_is_a_note_not_an_error(tmp_path, monkeypatch):
     assert "Embree row omitted: embreex not importable (test)" in (tmp_path / "results.md").read_text()
 
 
-@pytest.mark.skipif(not peers.embree_status()[0], reason="embreex not installed")
 def test_embree_hits_follow_our_conventions():
+    """embreex is in the test extra: its absence is a failure here, not a skip."""
+    assert peers.embree_status()[0], "embreex not installed (pip install -e '.[test]')"
     scene = tiny_object()
     ref = wa.build(scene, "warp_mesh")
     views = B.make_views(scene, "object", 1, 0, 16, 12, "cpu", ref)

@@ -5,6 +5,7 @@ test gives (conftest.assert_finds_what_its_test_finds)."""
 
 import numpy as np
 import pytest
+import warp as wp
 
 import warp_accel as wa
 from warp_accel.scenes.procedural import icosphere
@@ -98,3 +99,59 @@ def test_origins_far_from_the_scene(kind, params, plane_scene):
     """Origins 1e4 scene sizes away, aimed into the scene (grid entry cell from a far start point)."""
     o, d = far_view_rays(plane_scene, 400, 4e4, 5)
     assert_finds_what_its_test_finds(plane_scene, kind, params, o, d, label="1e4 sizes away")
+
+
+# the in-kernel queries a user calls (each rescales the direction itself)
+USER_QUERIES = {
+    "uniform_grid": ("uniform_grid", "uniform_grid_closest_hit", "uniform_grid_any_hit"),
+    "two_level_grid": ("two_level_grid", "two_level_grid_closest_hit", "two_level_grid_any_hit"),
+    "irregular_grid": ("irregular_grid", "irregular_grid_closest_hit", "irregular_grid_any_hit"),
+}
+_user_kernels = {}
+
+
+def user_kernel(accel):
+    kind = accel.kind
+    if kind not in _user_kernels:
+        import importlib
+
+        mod_name, closest_name, any_name = USER_QUERIES[kind]
+        mod = importlib.import_module(f"warp_accel.kernels.{mod_name}")
+        handle_type, closest, anyhit = accel.handle_type, getattr(mod, closest_name), getattr(mod, any_name)
+
+        @wp.kernel(module="unique")
+        def query(g: handle_type, o: wp.array(dtype=wp.vec3), d: wp.array(dtype=wp.vec3),
+                  t: wp.array(dtype=float), p: wp.array(dtype=int), a: wp.array(dtype=int)):
+            i = wp.tid()
+            h = closest(g, o[i], d[i], 0.0, 1.0e38)
+            t[i] = h.t
+            p[i] = h.prim
+            a[i] = wp.where(anyhit(g, o[i], d[i], 0.0, 1.0e38).prim >= 0, 1, 0)
+
+        _user_kernels[kind] = query
+    return _user_kernels[kind]
+
+
+@pytest.mark.parametrize("kind", GRIDS)
+def test_user_kernel_any_direction_length(kind, plane_scene):
+    """The in-kernel queries called from a user's kernel with unscaled directions of length 2^-100 ..
+    2^100 (components down to ~1e-31, below geometry.TINY_DIR): the same hits as brute force through
+    the trace kernel, t exactly scaled."""
+    rng = np.random.default_rng(29)
+    lo, hi = plane_scene.bounds
+    o = rng.uniform(lo, hi, (500, 3)).astype(np.float32)
+    d = rng.normal(size=(500, 3)).astype(np.float32)
+    d[:100, 1] = 0.0
+    ref = build_cached(plane_scene, "brute_force", "cpu").trace(o, d)
+    acc = build_cached(plane_scene, kind, "cpu")
+    for e in (-100, -40, 0, 40, 100):
+        s = np.float32(2.0**e)
+        t = wp.empty(len(o), dtype=float)
+        p = wp.empty(len(o), dtype=int)
+        a = wp.empty(len(o), dtype=int)
+        wp.launch(user_kernel(acc), len(o), [acc.handle, wp.array(o, dtype=wp.vec3), wp.array(d * s, dtype=wp.vec3),
+                                              t, p, a])
+        hit = p.numpy() >= 0
+        assert np.array_equal(hit, ref.hit), e
+        assert np.array_equal(a.numpy() == 1, ref.hit), e
+        np.testing.assert_array_equal(t.numpy()[hit] * s, ref.t[hit])

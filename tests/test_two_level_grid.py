@@ -381,37 +381,3 @@ def test_issue9_declared_planes_are_bit_exact():
             allowed.append(warp_grid_planes(corner, ls, np.arange(r + 1)))
         assert np.isin(p, np.concatenate(allowed)).all()
         assert len(p) > dims[k]  # the leaf planes are declared too
-
-
-@wp.kernel(module="unique")
-def _issue9_user_kernel(g: K.TwoLevelGridHandle, o: wp.array(dtype=wp.vec3), d: wp.array(dtype=wp.vec3),
-                        t: wp.array(dtype=float), p: wp.array(dtype=int), a: wp.array(dtype=int)):
-    i = wp.tid()
-    h = K.two_level_grid_closest_hit(g, o[i], d[i], 0.0, 1.0e38)
-    t[i] = h.t
-    p[i] = h.prim
-    a[i] = wp.where(K.two_level_grid_any_hit(g, o[i], d[i], 0.0, 1.0e38).prim >= 0, 1, 0)
-
-
-def test_issue9_user_kernel_any_direction_length(plane_scene):
-    """The in-kernel queries called from a user's kernel with unscaled directions of length 2^-100 ..
-    2^100 (components down to ~1e-31, below geometry.TINY_DIR): the same hits as brute force through
-    the trace kernel, t exactly scaled."""
-    rng = np.random.default_rng(29)
-    lo, hi = plane_scene.bounds
-    o = rng.uniform(lo, hi, (500, 3)).astype(np.float32)
-    d = rng.normal(size=(500, 3)).astype(np.float32)
-    d[:100, 1] = 0.0
-    ref = build_cached(plane_scene, "brute_force", "cpu").trace(o, d)
-    acc = build_cached(plane_scene, KIND, "cpu")
-    for e in (-100, -40, 0, 40, 100):
-        s = np.float32(2.0**e)
-        t = wp.empty(len(o), dtype=float)
-        p = wp.empty(len(o), dtype=int)
-        a = wp.empty(len(o), dtype=int)
-        wp.launch(_issue9_user_kernel, len(o),
-                  [acc.handle, wp.array(o, dtype=wp.vec3), wp.array(d * s, dtype=wp.vec3), t, p, a])
-        hit = p.numpy() >= 0
-        assert np.array_equal(hit, ref.hit), e
-        assert np.array_equal(a.numpy() == 1, ref.hit), e
-        np.testing.assert_array_equal(t.numpy()[hit] * s, ref.t[hit])

@@ -155,8 +155,15 @@ def run_animation(anim, kinds, width, height, repeats, device="cpu", threads=Non
     o, d = anim.camera(width, height, device)
     rs = RaySet("primary", o, d, None, False, device)
     log(f"== dynamic {anim.name}: {n_tris} triangles, {anim.frames} frames (first is warm-up), {rs.n} rays")
+    # our structures that refit: forced refit every frame (the quality loss), and update's "auto" rule
+    refits = {}
+    for k in kinds:
+        if k != "warp_mesh" and wa.accel._REGISTRY[k].can_refit():
+            refits[f"{k}_refit"] = (k, "refit")
+            refits[f"{k}_auto"] = (k, "auto")
+    live = {}
     per = {k: {"build": [], "trace": [], "ours_wrong": 0, "disagree": 0, "max_abs_dt": 0.0, "error": None}
-           for k in kinds + ["warp_mesh_refit"]}
+           for k in kinds + list(refits) + ["warp_mesh_refit"]}
     refit_scene = anim.scene(0)
     refit_scene.name = f"{anim.name}[refit]"
     _prepare(refit_scene, device)
@@ -187,6 +194,29 @@ def run_animation(anim, kinds, width, height, repeats, device="cpu", threads=Non
                 rec["build"].append(accel.stats["build_seconds"])
                 rec["trace"].append(sec)
             del accel
+        # our refits: one structure built at frame 0, updated every frame (update's own timer: the
+        # triangles reordered into leaf order and the boxes redone; the upload was made by _prepare)
+        for name, (kind, mode) in refits.items():
+            rec = per[name]
+            if rec["error"]:
+                continue
+            try:
+                if frame == 0:
+                    live[name] = wa.build(scene, kind, device=device)
+                    rec["updates"] = []
+                else:
+                    rec["updates"].append(live[name].update(scene, mode=mode))
+            except Exception as e:  # reported, not hidden
+                rec["error"] = repr(e)
+                log(f"  {name}: failed: {e!r}")
+                continue
+            sec = time_trace(live[name], rs, threads, repeats, statistics.median)
+            _record_compare(rec, rs.hits(), ref_hits, scene, rs, oracle)
+            if frame > 0:
+                rec["build"].append(live[name].stats["update_seconds"])
+                rec["trace"].append(sec)
+                rec["sah_growth"] = live[name].stats.get("refit_sah_growth")
+                rec["last_trace_vs_rebuild"] = sec / per[kind]["trace"][-1] if per[kind]["trace"] else None
         # refit: overwrite the points in place, then refit the BVH
         rec = per["warp_mesh_refit"]
         pts.assign(scene.vertices)
@@ -205,10 +235,13 @@ def run_animation(anim, kinds, width, height, repeats, device="cpu", threads=Non
     ref = per["warp_mesh_refit"]
     ref_b = statistics.median(ref["build"]) if ref["build"] else float("nan")
     ref_r = statistics.median(ref["trace"]) / rs.n if ref["trace"] else float("nan")
-    for name in kinds + ["warp_mesh_refit"]:
+    for name in kinds + list(refits) + ["warp_mesh_refit"]:
         rec = per[name]
-        row = {"kind": "warp_mesh" if name == "warp_mesh_refit" else name,
-               "mode": "refit" if name == "warp_mesh_refit" else "rebuild"}
+        kind, mode = refits.get(name, ("warp_mesh", "refit") if name == "warp_mesh_refit" else (name, "rebuild"))
+        row = {"kind": kind, "mode": mode}
+        if name in refits:
+            row.update(updates=rec.get("updates"), sah_growth_last=rec.get("sah_growth"),
+                       trace_vs_rebuild_last=rec.get("last_trace_vs_rebuild"))
         if rec["error"] or not rec["build"]:
             row["error"] = rec["error"] or "no timed frame"
             row["error_short"] = row["error"].splitlines()[0][:100].replace("|", "/")

@@ -178,16 +178,21 @@ def depth_need(c: int, max_leaf: int) -> int:
     return k
 
 
+@wp.func
+def tri_box(verts: wp.array(dtype=wp.vec3), p: int):
+    """Box of triangle p of the 3-vertices-per-triangle array (the build's and the refit's)."""
+    a = verts[3 * p]
+    b = verts[3 * p + 1]
+    c = verts[3 * p + 2]
+    return vmin(vmin(a, b), c), vmax(vmax(a, b), c)
+
+
 @wp.kernel
 def prim_bounds(verts: wp.array(dtype=wp.vec3), tri_lo: wp.array(dtype=wp.vec3), tri_hi: wp.array(dtype=wp.vec3),
                 cent: wp.array(dtype=wp.vec3), node_lo: wp.array(dtype=wp.vec3), node_hi: wp.array(dtype=wp.vec3),
                 node_clo: wp.array(dtype=wp.vec3), node_chi: wp.array(dtype=wp.vec3)):
     i = wp.tid()
-    a = verts[3 * i]
-    b = verts[3 * i + 1]
-    c = verts[3 * i + 2]
-    lo = vmin(vmin(a, b), c)
-    hi = vmax(vmax(a, b), c)
+    lo, hi = tri_box(verts, i)
     ce = centroid(lo, hi)
     tri_lo[i] = lo
     tri_hi[i] = hi
@@ -1271,6 +1276,127 @@ def root_abs_max(nodes: wp.array(dtype=BvhNode), out: wp.array(dtype=float)):
 def copy_wnodes(src: wp.array(dtype=Bvh4Node), dst: wp.array(dtype=Bvh4Node)):
     i = wp.tid()
     dst[i] = src[i]
+
+
+# ---------------------------------------------------------------- refit
+# Bounds recomputed bottom-up for moved vertices, topology kept. Children always have larger
+# indices than their parent (binary: i + 1 and first; wide: allocated when the parent is made), so
+# a reverse index order is bottom-up: one thread walks it on the CPU (a launch runs on one thread
+# anyway); a GPU launches one level at a time, deepest first (order/begin from the host).
+
+
+@wp.func
+def slots_box(verts: wp.array(dtype=wp.vec3), prim_idx: wp.array(dtype=int), first: int, count: int):
+    lo = wp.vec3(INF)
+    hi = wp.vec3(-INF)
+    for s in range(first, first + count):
+        p = s  # verts in leaf-slot order (the watertight layout): read in order
+        if prim_idx.shape[0] > 0:
+            p = prim_idx[s]
+        tlo, thi = tri_box(verts, p)
+        lo = vmin(lo, tlo)
+        hi = vmax(hi, thi)
+    return lo, hi
+
+
+@wp.func
+def refit_binary_node(i: int, verts: wp.array(dtype=wp.vec3), prim_idx: wp.array(dtype=int),
+                      nodes: wp.array(dtype=BvhNode)):
+    n = nodes[i]
+    if n.skip < 0:
+        llo, lhi = slots_box(verts, prim_idx, n.first, -n.skip)
+        n.lo = llo
+        n.hi = lhi
+    else:
+        a = nodes[i + 1]
+        c = nodes[n.first]
+        n.lo = vmin(a.lo, c.lo)
+        n.hi = vmax(a.hi, c.hi)
+    nodes[i] = n
+
+
+@wp.func
+def refit_wide_node(w: int, verts: wp.array(dtype=wp.vec3), prim_idx: wp.array(dtype=int),
+                    wnodes: wp.array(dtype=Bvh4Node), leaf_bits: int):
+    """Child k's box: the union of its wide child's lanes, or of its leaf's triangles."""
+    n = wnodes[w]
+    for k in range(4):
+        if n.count[k] >= 0:
+            lo = wp.vec3(INF)
+            hi = wp.vec3(-INF)
+            r = n.ref[k]
+            if r >= 0:
+                c = wnodes[r]
+                for j in range(4):
+                    if c.count[j] >= 0:
+                        lo = vmin(lo, wp.vec3(c.lo_x[j], c.lo_y[j], c.lo_z[j]))
+                        hi = vmax(hi, wp.vec3(c.hi_x[j], c.hi_y[j], c.hi_z[j]))
+            else:
+                code = -1 - r
+                lo, hi = slots_box(verts, prim_idx, code >> leaf_bits, (code & ((1 << leaf_bits) - 1)) + 1)
+            n.lo_x[k] = lo[0]
+            n.lo_y[k] = lo[1]
+            n.lo_z[k] = lo[2]
+            n.hi_x[k] = hi[0]
+            n.hi_y[k] = hi[1]
+            n.hi_z[k] = hi[2]
+    wnodes[w] = n
+
+
+@wp.kernel
+def refit_binary_serial(num: int, verts: wp.array(dtype=wp.vec3), prim_idx: wp.array(dtype=int),
+                        nodes: wp.array(dtype=BvhNode)):
+    for k in range(num):
+        refit_binary_node(num - 1 - k, verts, prim_idx, nodes)
+
+
+@wp.kernel
+def refit_binary_level(order: wp.array(dtype=int), begin: int, verts: wp.array(dtype=wp.vec3),
+                       prim_idx: wp.array(dtype=int), nodes: wp.array(dtype=BvhNode)):
+    refit_binary_node(order[begin + wp.tid()], verts, prim_idx, nodes)
+
+
+@wp.kernel
+def refit_wide_serial(num: int, verts: wp.array(dtype=wp.vec3), prim_idx: wp.array(dtype=int),
+                      wnodes: wp.array(dtype=Bvh4Node), leaf_bits: int):
+    for k in range(num):
+        refit_wide_node(num - 1 - k, verts, prim_idx, wnodes, leaf_bits)
+
+
+@wp.kernel
+def refit_wide_level(order: wp.array(dtype=int), begin: int, verts: wp.array(dtype=wp.vec3),
+                     prim_idx: wp.array(dtype=int), wnodes: wp.array(dtype=Bvh4Node), leaf_bits: int):
+    refit_wide_node(order[begin + wp.tid()], verts, prim_idx, wnodes, leaf_bits)
+
+
+@wp.kernel
+def wide_root_box(wnodes: wp.array(dtype=Bvh4Node), out: wp.array(dtype=wp.vec3)):
+    n = wnodes[0]
+    lo = wp.vec3(INF)
+    hi = wp.vec3(-INF)
+    for j in range(4):
+        if n.count[j] >= 0:
+            lo = vmin(lo, wp.vec3(n.lo_x[j], n.lo_y[j], n.lo_z[j]))
+            hi = vmax(hi, wp.vec3(n.hi_x[j], n.hi_y[j], n.hi_z[j]))
+    out[0] = lo
+    out[1] = hi
+
+
+@wp.kernel
+def wide_sah(wnodes: wp.array(dtype=Bvh4Node), root_area: float, cost_ratio: float, sah: wp.array(dtype=float)):
+    """SAH cost of the 4-wide tree relative to the root's area: 1 per wide node visit (the root's
+    included by the caller), cost_ratio per triangle of a leaf, each weighted by its box's area."""
+    n = wnodes[wp.tid()]
+    acc = float(0.0)
+    for j in range(4):
+        c = n.count[j]
+        if c >= 0:
+            a = half_area(wp.vec3(n.lo_x[j], n.lo_y[j], n.lo_z[j]), wp.vec3(n.hi_x[j], n.hi_y[j], n.hi_z[j]))
+            if c == 0:
+                acc += a
+            else:
+                acc += a * cost_ratio * float(c)
+    wp.atomic_add(sah, 0, acc / root_area)
 
 
 # ---------------------------------------------------------------- traversals

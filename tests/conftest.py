@@ -66,9 +66,10 @@ def kind_variants(kinds=None, fast=True):
     return out
 
 
-def trace_pair(scene, kind, params, origins, directions, tmin=0.0, tmax=np.inf, any_hit=False):
-    """(hits of kind/params, hits of brute force with the same triangle test) on the same rays."""
-    accel = build_cached(scene, kind, "cpu", **params)
+def trace_pair(scene, kind, params, origins, directions, tmin=0.0, tmax=np.inf, any_hit=False, accel=None):
+    """(hits of kind/params, hits of brute force with the same triangle test) on the same rays; ``accel``:
+    a structure already made for ``scene`` (e.g. refitted to it) instead of a build."""
+    accel = accel if accel is not None else build_cached(scene, kind, "cpu", **params)
     ref = build_cached(scene, "brute_force", "cpu", triangle_test=params.get("triangle_test", "watertight"))
     return (accel.trace(origins, directions, tmin, tmax, any_hit=any_hit),
             ref.trace(origins, directions, tmin, tmax, any_hit=any_hit))
@@ -93,7 +94,7 @@ def outside_own_box(scene, o, d, t, prim):
 
 
 def assert_finds_what_its_test_finds(scene, kind, params, origins, directions, tmin=0.0, tmax=np.inf, any_hit=None,
-                                     label=""):
+                                     label="", accel=None):
     """A structure must return exactly what brute force with the same triangle test returns: the same
     hit/miss per ray and, for closest hits, the same t (same test, same inputs: bit-identical; a
     different prim only as a tie at that t). Two excuses: rays where the float64 oracle confirms that
@@ -103,7 +104,7 @@ def assert_finds_what_its_test_finds(scene, kind, params, origins, directions, t
     result = None
     n = len(origins)
     for ah in ((False, True) if any_hit is None else (any_hit,)):
-        hits, ref = trace_pair(scene, kind, params, origins, directions, tmin, tmax, ah)
+        hits, ref = trace_pair(scene, kind, params, origins, directions, tmin, tmax, ah, accel=accel)
         differ = hits.hit != ref.hit
         if not ah:
             t_differ = hits.hit & ref.hit & (hits.t != ref.t)

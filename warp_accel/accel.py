@@ -300,6 +300,48 @@ class Accel:
     def _build(self):
         raise NotImplementedError
 
+    # ---- dynamic scenes
+    def update(self, vertices, mode: str = "auto") -> str:
+        """New vertex positions, same triangles: ``vertices`` of the scene's shape (numpy or wp.array), or
+        a Scene with the same faces (e.g. ``scene.with_vertices(v)``, its device copies made already).
+        Structures that can refit (the BVH) refit in "auto" mode, and rebuild when the refit lost too
+        much quality; all others rebuild. Returns what happened ("refit", "rebuild", "refit+rebuild"),
+        also in ``stats["update"]``, with ``stats["update_seconds"]``."""
+        if mode not in ("auto", "rebuild", "refit"):
+            raise ValueError(f"mode must be 'auto', 'refit' or 'rebuild', got {mode!r}")
+        if mode == "refit" and not self.can_refit():
+            raise ValueError(f"{self.kind} cannot refit (its cells/splits depend on the positions); "
+                             f"use mode='auto' or 'rebuild'")
+        if isinstance(vertices, Scene):
+            scene = vertices
+            same = scene.faces is self.scene.faces or (scene.faces.shape == self.scene.faces.shape and
+                                                        np.array_equal(scene.faces, self.scene.faces))
+            if not same or scene.vertices.shape != self.scene.vertices.shape:
+                raise ValueError("update: the new scene must have the same faces and vertex count (topology "
+                                 "kept); build a new structure for new topology")
+        else:
+            scene = self.scene.with_vertices(vertices)
+        t0 = time.perf_counter()
+        done = self._update(scene, mode)
+        wp.synchronize_device(self.device)
+        self.stats["update_seconds"] = time.perf_counter() - t0
+        self.stats["update"] = done
+        return done
+
+    @classmethod
+    def can_refit(cls) -> bool:
+        return False
+
+    def _update(self, scene, mode):
+        self._rebuild(scene)
+        return "rebuild"
+
+    def _rebuild(self, scene):
+        """A fresh build on ``scene`` in this object (same parameters and device)."""
+        keep = {k: self.stats[k] for k in ("update", "update_seconds", "updates") if k in self.stats}
+        self.__init__(scene, device=self.device, triangle_test=self.triangle_test, **self.params)
+        self.stats.update(keep)
+
     # ---- shared machinery
     def _load_modules(self):
         for m in self._modules():

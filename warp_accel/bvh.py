@@ -59,6 +59,8 @@ class BvhAccel(Accel):
             "max_depth": 48,  # <= the traversal stack (64)
             "slices": None,  # partition work items per node (None: 1 on CPU, more on GPU)
             "max_memory_bytes": 4 * 2**30,  # the build's peak (kept plus temporary arrays)
+            # update(mode="auto") rebuilds when a refit's SAH cost exceeds the last build's by this factor
+            "rebuild_growth": 1.3,
         }
 
     def _check_params(self):
@@ -84,6 +86,9 @@ class BvhAccel(Accel):
                 raise TypeError(f"bvh: {name} must be an int, got {type(v).__name__}")
             if not (lo <= v <= hi):
                 raise ValueError(f"bvh: {name} must be in [{lo}, {hi}], got {v}")
+        g = self.param("rebuild_growth")
+        if not _is_number(g) or not (math.isfinite(g) and g >= 1.0):
+            raise ValueError(f"bvh: rebuild_growth must be a finite number >= 1, got {g!r}")
         s = self.param("slices")
         if s is not None and (not _is_int(s) or not 1 <= s <= 1024):
             raise ValueError(f"bvh: slices must be None or an int in [1, 1024], got {s!r}")
@@ -439,6 +444,7 @@ class BvhAccel(Accel):
         h.root_lo = wp.vec3(*[float(x) for x in root["lo"]])
         h.root_hi = wp.vec3(*[float(x) for x in root["hi"]])
         self.handle = h
+        self._levels = None  # refit's per-level orders, made on the first GPU refit
         self.num_nodes = num_nodes
         wp.synchronize_device(dev)
         passes_total = sum(passes.values())
@@ -478,6 +484,8 @@ class BvhAccel(Accel):
                 "wide_sah_cost": wide_sah,
                 "wide_node_bytes": WIDE_NODE_BYTES,
             })
+        self.stats["tree_sah_cost"] = self.tree_sah_cost()
+        self.stats["build_tree_sah_cost"] = self.stats["tree_sah_cost"]
         if not self.keeps_binary():
             # only wide traversals selected: the binary nodes were a build step, not kept
             del self.arrays["nodes"]
@@ -486,3 +494,121 @@ class BvhAccel(Accel):
             self.stats["binary_nodes_kept"] = False
         else:
             self.stats["binary_nodes_kept"] = True
+
+    # ---------------------------------------------------------------- refit
+    @classmethod
+    def can_refit(cls) -> bool:
+        return True
+
+    def tree_sah_cost(self) -> float:
+        """SAH cost (relative to the root's area; Ct = 1, Ci = cost_ratio) of the tree the closest-hit
+        traversal walks: the quality measure of a refit against the last build."""
+        dev, h = self.device, self.handle
+        ratio = float(self.param("cost_ratio"))
+        sah = wp.zeros(1, dtype=float, device=dev)
+        if self._selected()[0] in WIDE_TRAVERSALS:
+            lo, hi = np.asarray(h.root_lo, np.float64), np.asarray(h.root_hi, np.float64)
+            e = hi - lo
+            area = float(e[0] * e[1] + e[1] * e[2] + e[2] * e[0])
+            if area <= 0.0:
+                return 1.0
+            wp.launch(K.wide_sah, h.num_wnodes, [h.wnodes, area, ratio, sah], device=dev)
+            return 1.0 + float(sah.numpy()[0])
+        hist = wp.zeros(self.param("max_leaf_size") + 1, dtype=int, device=dev)
+        wp.launch(K.tree_stats, h.num_nodes, [h.nodes, ratio, sah, hist], device=dev)
+        return float(sah.numpy()[0])
+
+    def refit(self, vertices):
+        """Moves the vertices (same triangles) and recomputes every node box bottom-up, topology
+        kept: no split is re-decided, so the tree's quality may drop after large motion (see
+        ``stats["refit_sah_growth"]`` and ``update``). ``vertices``: the scene's shape, numpy or wp.array."""
+        self.update(vertices, mode="refit")
+
+    def _update(self, scene, mode):
+        if mode == "rebuild":
+            self._rebuild(scene)
+            return "rebuild"
+        self._refit_to(scene)
+        growth = self.stats["refit_sah_growth"]
+        if mode == "auto" and growth > self.param("rebuild_growth"):
+            self._rebuild(scene)
+            return "refit+rebuild"
+        return "refit"
+
+    def _refit_levels(self):
+        """Per tree: node indices deepest level first, and each level's (begin, count); for one
+        launch per level on a GPU. Computed once per build from the topology."""
+        if getattr(self, "_levels", None) is None:
+            out = {}
+            h = self.handle
+            if h.num_nodes:
+                nd = h.nodes.numpy()
+                skip, first = nd["skip"], nd["first"]
+                frontier, levels = np.array([0]), []
+                while len(frontier):
+                    levels.append(frontier)
+                    inner = frontier[skip[frontier] >= 0]
+                    frontier = np.concatenate([inner + 1, first[inner]])
+                out["binary"] = levels[::-1]
+            if h.num_wnodes:
+                ref = h.wnodes.numpy()["ref"]
+                frontier, levels = np.array([0]), []
+                while len(frontier):
+                    levels.append(frontier)
+                    r = ref[frontier]
+                    frontier = r[r >= 0]
+                out["wide"] = levels[::-1]
+            self._levels = {k: (wp.array(np.concatenate(v).astype(np.int32), dtype=int, device=self.device),
+                                [len(x) for x in v]) for k, v in out.items()}
+        return self._levels
+
+    def _refit_to(self, scene):
+        dev, h = self.device, self.handle
+        t0 = time.perf_counter()
+        self.scene = scene
+        verts = scene.tri_verts_array(dev)
+        kept = h.tris.data
+        src = self.triangles()  # the new vertices in the layout of triangle_test
+        self.arrays["triangles"] = kept
+        wp.launch(K.reorder_tris, scene.num_triangles, [h.prim_idx, src.data, kept], device=dev)
+        if not src.fast:
+            # the kept triangles are the vertices in leaf-slot order: boxes from them, read in order
+            verts, slot_prim = kept, wp.empty(0, dtype=int, device=dev)
+        else:
+            slot_prim = h.prim_idx
+        # the CPU walks each tree in one launch; a GPU (or a test, _refit_by_level) one level at a time
+        levels = self._refit_levels() if not dev.is_cpu or getattr(self, "_refit_by_level", False) else None
+        if h.num_nodes:
+            if levels is None:
+                wp.launch(K.refit_binary_serial, 1, [h.num_nodes, verts, slot_prim, h.nodes], device=dev)
+            else:
+                order, sizes = levels["binary"]
+                for begin, count in zip(np.cumsum([0] + sizes[:-1]), sizes):
+                    wp.launch(K.refit_binary_level, count, [order, int(begin), verts, slot_prim, h.nodes],
+                              device=dev)
+        if h.num_wnodes:
+            if levels is None:
+                wp.launch(K.refit_wide_serial, 1, [h.num_wnodes, verts, slot_prim, h.wnodes, h.leaf_bits],
+                          device=dev)
+            else:
+                order, sizes = levels["wide"]
+                for begin, count in zip(np.cumsum([0] + sizes[:-1]), sizes):
+                    wp.launch(K.refit_wide_level, count, [order, int(begin), verts, slot_prim, h.wnodes,
+                                                          h.leaf_bits], device=dev)
+        if h.num_nodes:
+            root = h.nodes[0:1].numpy()[0]
+            lo, hi = root["lo"], root["hi"]
+        else:
+            box = wp.empty(2, dtype=wp.vec3, device=dev)
+            wp.launch(K.wide_root_box, 1, [h.wnodes, box], device=dev)
+            lo, hi = box.numpy()
+        h.root_lo = wp.vec3(*[float(x) for x in lo])
+        h.root_hi = wp.vec3(*[float(x) for x in hi])
+        h.abs_max = float(np.abs(np.concatenate([lo, hi]).astype(np.float32)).max())
+        wp.synchronize_device(dev)
+        seconds = time.perf_counter() - t0
+        sah = self.tree_sah_cost()
+        self.stats["tree_sah_cost"] = sah
+        self.stats["refit_sah_growth"] = sah / self.stats["build_tree_sah_cost"]
+        self.stats["refit_seconds"] = seconds
+        self.stats["refits"] = self.stats.get("refits", 0) + 1

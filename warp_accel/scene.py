@@ -170,6 +170,29 @@ class Scene:
             self._device_cache[key] = wp.array(self.mesh_ids, dtype=wp.int32, device=device)
         return self._device_cache[key]
 
+    def with_vertices(self, vertices) -> "Scene":
+        """The same triangles (faces, mesh ids, names) on moved vertices: the input of refit/update.
+        The vertex count must not change (a topology change needs a new Scene and a new build)."""
+        v = _as_numpy(vertices, "vertices")
+        if v.dtype.kind != "f":
+            raise TypeError(f"vertices must be floating point, got dtype {v.dtype}")
+        if v.ndim == 1 and v.size == self.vertices.size:
+            v = v.reshape(-1, 3)
+        if v.shape != self.vertices.shape:
+            raise ValueError(f"vertices must have the scene's shape {self.vertices.shape} (same vertex count: the "
+                             f"topology is kept), got {v.shape}; build a new Scene for new topology")
+        if not np.all(np.isfinite(v)):
+            bad = int(np.argwhere(~np.isfinite(v).all(axis=1))[0, 0])
+            raise ValueError(f"vertices contain NaN or inf (first at vertex {bad})")
+        if np.abs(v).max() > np.finfo(np.float32).max:
+            raise ValueError("vertices overflow float32")
+        out = object.__new__(Scene)
+        out.__dict__.update(self.__dict__)
+        out.vertices = np.ascontiguousarray(v, dtype=np.float32)
+        # device copies of the faces and mesh ids stay valid; those of the vertices do not
+        out._device_cache = {k: a for k, a in self._device_cache.items() if k[0] in ("idx", "ids")}
+        return out
+
     def transformed(self, scale: float = 1.0, offset=(0.0, 0.0, 0.0)) -> "Scene":
         v = self.vertices.astype(np.float64) * scale + np.asarray(offset, dtype=np.float64)
         return Scene(v.astype(np.float32), self.faces, name=f"{self.name}*{scale}+{tuple(offset)}",

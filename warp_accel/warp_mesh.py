@@ -1,5 +1,7 @@
 """warp_mesh: wp.Mesh + wp.mesh_query_ray, the reference every structure is compared with."""
 
+import time
+
 from .kernels import warp_mesh as K
 import warp as wp
 
@@ -39,6 +41,25 @@ class WarpMeshAccel(Accel):
         h.indices = idx
         h.exact = 1 if self.param("interval") == "exact" else 0
         self.handle = h
+
+    @classmethod
+    def can_refit(cls) -> bool:
+        return True
+
+    def _update(self, scene, mode):
+        if mode == "rebuild":
+            self._rebuild(scene)
+            return "rebuild"
+        # wp.Mesh.refit: the points overwritten in place (the mesh keeps their address), bounds redone
+        t0 = time.perf_counter()
+        pts = self.arrays["points"]
+        pts.assign(scene.vertices)
+        scene._device_cache[("pts", str(self.device))] = pts
+        self.scene = scene
+        self.mesh.refit()
+        wp.synchronize_device(self.device)
+        self.stats["refit_seconds"] = time.perf_counter() - t0
+        return "refit"
 
     def extra_memory_bytes(self):
         # wp.Mesh's BVH lives in native memory Warp does not expose. Counted as Warp 1.20's native code

@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test report clean
+.PHONY: demo test clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -17,16 +17,6 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests
-
-# the report's plots need matplotlib (the "report" extra): the well-kept plotting library
-REPORT_STAMP := $(VENV)/.installed-report
-$(REPORT_STAMP): $(STAMP)
-	$(BIN)/pip install -q -e '.[test,report]'
-	touch $(REPORT_STAMP)
-
-# make report REPORT_ARGS=--quick for the CI-sized preset (full: about 15 minutes on 2 cores)
-report: $(REPORT_STAMP)
-	$(BIN)/python bench/report.py $(REPORT_ARGS) --out out/report
 
 clean:
 	rm -rf $(VENV) out

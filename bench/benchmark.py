@@ -65,7 +65,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import warp_accel as wa  # noqa: E402
 from warp_accel import rays as R  # noqa: E402
-from warp_accel.picture import heat, shade, write_png  # noqa: E402,F401  (also used by report.py)
+from warp_accel.picture import heat, shade, write_png  # noqa: E402
 from warp_accel.classify import (CLASSIFY_MIN_HIT_FRACTION, INTERIOR_FRONT_FRACTION, _unit_dirs,  # noqa: E402,F401
                                  classify, enclosure, shared_scene_classes)
 from warp_accel.parallel import default_threads  # noqa: E402
@@ -218,8 +218,6 @@ def bench_scene(scene, args, device, inside):
                   args.width, args.height, vmax)
     result = {"scene": scene.name, "triangles": scene.num_triangles, "inside_view": inside,
               "resolution": [args.width, args.height], "threads_all": all_threads, "rows": rows, "png": png}
-    if getattr(args, "keep_panels", False):  # numpy images for the report's composite (not JSON)
-        result["panels"] = panels
     return result
 
 

@@ -186,6 +186,38 @@ def ray_flag(o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> int:
 
 
 @wp.func
+def ray_interval(tmins: wp.array(dtype=float), tmaxs: wp.array(dtype=float), tmin_s: float, tmax_s: float,
+                 i: int) -> wp.vec2:
+    """Ray i's [tmin, tmax): per-ray arrays, or the scalars when the arrays are empty (no n-sized
+    interval arrays made for the common scalar call)."""
+    t0 = tmin_s
+    t1 = tmax_s
+    if tmins.shape[0] > 0:
+        t0 = tmins[i]
+    if tmaxs.shape[0] > 0:
+        t1 = tmaxs[i]
+    return wp.vec2(t0, t1)
+
+
+@wp.func
+def record_bad_ray(o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, i: int, bad: wp.array(dtype=int)):
+    """Validation inside the trace kernels: bad[0] counts invalid rays, bad[1] keeps the first one's
+    index, bad[2] its ray_flag code (written by that ray alone once bad[1] has settled: see trace)."""
+    if ray_flag(o, d, tmin, tmax) != 0:
+        wp.atomic_add(bad, 0, 1)
+        wp.atomic_min(bad, 1, i)
+
+
+@wp.kernel
+def bad_ray_code(origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
+                 tmins: wp.array(dtype=float), tmaxs: wp.array(dtype=float), tmin_s: float, tmax_s: float,
+                 bad: wp.array(dtype=int)):
+    i = bad[1]
+    t = ray_interval(tmins, tmaxs, tmin_s, tmax_s, i)
+    bad[2] = ray_flag(origins[i], directions[i], t[0], t[1])
+
+
+@wp.func
 def empty_hit() -> Hit:
     h = Hit()
     h.t = INF

@@ -498,7 +498,7 @@ def instance_queries(handle_type, closest_fn, any_fn):
 def make_instances_trace_kernel(handle_type, closest, anyq, block: int):
     """The batch kernel of Instances.trace: as accel.make_trace_kernel (interleaved blocks of
     ``block`` rays, the caller's INTERLEAVE_BLOCK), plus the instance index."""
-    from .geometry import ray_flag
+    from .geometry import ray_interval, record_bad_ray
 
     BLOCK = int(block)
 
@@ -509,6 +509,8 @@ def make_instances_trace_kernel(handle_type, closest, anyq, block: int):
         directions: wp.array(dtype=wp.vec3),
         tmins: wp.array(dtype=float),
         tmaxs: wp.array(dtype=float),
+        tmin_s: float,
+        tmax_s: float,
         any_hit: int,
         first: int,
         stride: int,
@@ -520,21 +522,22 @@ def make_instances_trace_kernel(handle_type, closest, anyq, block: int):
         out_cost: wp.array(dtype=int),
         out_tests: wp.array(dtype=int),
         validate: int,
-        out_flags: wp.array(dtype=wp.int8),
+        bad: wp.array(dtype=int),
     ):
         tid = wp.tid()
         i = ((tid // BLOCK) * stride + first) * BLOCK + tid % BLOCK
         if i >= origins.shape[0]:
             return
+        t = ray_interval(tmins, tmaxs, tmin_s, tmax_s, i)
         if validate != 0:
-            out_flags[i] = wp.int8(ray_flag(origins[i], directions[i], tmins[i], tmaxs[i]))
+            record_bad_ray(origins[i], directions[i], t[0], t[1], i, bad)
         s = direction_scale(directions[i])
         d = directions[i] * s
         h = InstanceHit()
         if any_hit != 0:
-            h = anyq(handle, origins[i], d, tmins[i] / s, tmaxs[i] / s)
+            h = anyq(handle, origins[i], d, t[0] / s, t[1] / s)
         else:
-            h = closest(handle, origins[i], d, tmins[i] / s, tmaxs[i] / s)
+            h = closest(handle, origins[i], d, t[0] / s, t[1] / s)
         out_t[i] = h.t * s
         out_prim[i] = h.prim
         out_inst[i] = h.instance

@@ -80,7 +80,7 @@ INTERLEAVE_BLOCK = wp.constant(64)
 def make_trace_kernel(handle_type, closest_fn, any_fn):
     """One batch kernel per structure: ray i of the (sub)range calls the structure's query."""
     from .kernels.geometry import Hit, direction_scale  # noqa: F401  (kernel closure needs the type importable)
-    from .kernels.geometry import ray_flag
+    from .kernels.geometry import ray_interval, record_bad_ray
 
     # fuse_fp off: FMA contraction would round the two edge functions of a shared edge differently,
     # which breaks the watertight test (no speed difference measured on CPU).
@@ -91,6 +91,8 @@ def make_trace_kernel(handle_type, closest_fn, any_fn):
         directions: wp.array(dtype=wp.vec3),
         tmins: wp.array(dtype=float),
         tmaxs: wp.array(dtype=float),
+        tmin_s: float,
+        tmax_s: float,
         any_hit: int,
         first: int,
         stride: int,
@@ -101,7 +103,7 @@ def make_trace_kernel(handle_type, closest_fn, any_fn):
         out_cost: wp.array(dtype=int),
         out_tests: wp.array(dtype=int),
         validate: int,
-        out_flags: wp.array(dtype=wp.int8),
+        bad: wp.array(dtype=int),
     ):
         # blocks of INTERLEAVE_BLOCK rays, block first, first + stride, ...: one launch per host
         # thread, interleaved so every thread gets a fair share of the expensive rays; whole blocks
@@ -110,18 +112,17 @@ def make_trace_kernel(handle_type, closest_fn, any_fn):
         i = ((tid // INTERLEAVE_BLOCK) * stride + first) * INTERLEAVE_BLOCK + tid % INTERLEAVE_BLOCK
         if i >= origins.shape[0]:
             return
+        t = ray_interval(tmins, tmaxs, tmin_s, tmax_s, i)
         if validate != 0:
-            flag = ray_flag(origins[i], directions[i], tmins[i], tmaxs[i])
-            if flag != 0:  # flags start zeroed: the common case stores nothing
-                out_flags[i] = wp.int8(flag)
+            record_bad_ray(origins[i], directions[i], t[0], t[1], i, bad)
         # exact power-of-two rescale: identical results for ordinary directions, and directions whose
         # components are all tiny (e.g. (0, 0, 1e-30)) are not mistaken for zero
         s = direction_scale(directions[i])
         d = directions[i] * s
         if any_hit != 0:
-            h = any_fn(handle, origins[i], d, tmins[i] / s, tmaxs[i] / s)
+            h = any_fn(handle, origins[i], d, t[0] / s, t[1] / s)
         else:
-            h = closest_fn(handle, origins[i], d, tmins[i] / s, tmaxs[i] / s)
+            h = closest_fn(handle, origins[i], d, t[0] / s, t[1] / s)
         out_t[i] = h.t * s
         out_prim[i] = h.prim
         out_u[i] = h.u
@@ -230,10 +231,43 @@ def _interval(x, name, shape, n, device):
         v = float(a)
         if np.isnan(v):
             raise ValueError(f"{name} is NaN")
-        return wp.full(n, v, dtype=float, device=device)
+        return np.float32(v)  # passed to the kernel as a scalar (see interval_args)
     if a.shape != tuple(shape):
         raise ValueError(f"{name} must be a scalar or have the rays' leading shape {tuple(shape)}, got {a.shape}")
     return wp.array(np.ascontiguousarray(a.reshape(-1), dtype=np.float32), dtype=float, device=device)
+
+
+_EMPTY_INTERVALS = {}
+
+
+def interval_args(t, device):
+    """(array, scalar) kernel arguments for a ray interval end given as a per-ray array or a scalar."""
+    if isinstance(t, wp.array):
+        return t, 0.0
+    key = str(device)
+    if key not in _EMPTY_INTERVALS:
+        _EMPTY_INTERVALS[key] = wp.empty(0, dtype=float, device=device)
+    return _EMPTY_INTERVALS[key], float(t)
+
+
+def new_bad_ray_record(device):
+    """The 3-int validation record of a trace kernel: count, first index (starts at int32 max), code."""
+    return wp.array([0, 2**31 - 1, 0], dtype=int, device=device)
+
+
+def raise_for_bad_rays(bad, rays):
+    """After a validated trace: ValueError naming the first invalid ray and what is wrong with it."""
+    count, first = (int(x) for x in bad.numpy()[:2])
+    if count == 0:
+        return
+    from .kernels.geometry import bad_ray_code
+
+    a0, s0 = interval_args(rays.t0, bad.device)
+    a1, s1 = interval_args(rays.t1, bad.device)
+    wp.launch(bad_ray_code, 1, [rays.o, rays.d, a0, a1, s0, s1, bad], device=bad.device)
+    code = int(bad.numpy()[2])
+    where = tuple(int(i) for i in np.unravel_index(first, rays.shape)) if len(rays.shape) > 1 else first
+    raise ValueError(f"{count} invalid rays; first: ray {where}: {RAY_FLAG_MESSAGES[code]}")
 
 
 class Accel:
@@ -419,15 +453,10 @@ class Accel:
                 cost=wp.empty(n, dtype=int, device=dev),
                 tests=wp.empty(n, dtype=int, device=dev),
             )
-        flags = wp.zeros(n, dtype=wp.int8, device=dev) if validate else None
-        self.trace_device(rays.o, rays.d, rays.t0, rays.t1, any_hit, arrays, threads, flags=flags)
+        bad = new_bad_ray_record(dev) if validate else None
+        self.trace_device(rays.o, rays.d, rays.t0, rays.t1, any_hit, arrays, threads, flags=bad)
         if validate and n:
-            f = flags.numpy()
-            bad = np.flatnonzero(f)
-            if len(bad):
-                first = int(bad[0])
-                where = tuple(int(i) for i in np.unravel_index(first, rays.shape)) if len(rays.shape) > 1 else first
-                raise ValueError(f"{len(bad)} invalid rays; first: ray {where}: {RAY_FLAG_MESSAGES[int(f[first])]}")
+            raise_for_bad_rays(bad, rays)
         if extra:
             from .kernels import rays as RK
 
@@ -446,8 +475,8 @@ class Accel:
 
     def trace_device(self, o, d, t0, t1, any_hit, out, threads=None, flags=None):
         """Traces rays already on the device into ``out`` (dict of t, prim, u, v, cost and optionally
-        tests arrays; a missing tests array is allocated). No validation or copies: this is what the
-        benchmark times."""
+        tests arrays; a missing tests array is allocated); ``t0``/``t1``: per-ray float arrays or
+        scalars. No validation or copies: this is what the benchmark times."""
         kernel = self._trace_kernel()
         handle = self.handle
         dev = self.device
@@ -458,7 +487,9 @@ class Accel:
             out["tests"] = wp.empty(n, dtype=int, device=dev)
         validate = 0 if flags is None else 1
         if flags is None:
-            flags = wp.empty(1, dtype=wp.int8, device=dev)
+            flags = wp.empty(3, dtype=int, device=dev)
+        a0, s0 = interval_args(t0, dev)
+        a1, s1 = interval_args(t1, dev)
         block = int(INTERLEAVE_BLOCK)
         n_blocks = (n + block - 1) // block
 
@@ -466,8 +497,8 @@ class Accel:
             wp.launch(
                 kernel,
                 count * block,
-                [handle, o, d, t0, t1, flag, first, stride, out["t"], out["prim"], out["u"], out["v"], out["cost"],
-                 out["tests"], validate, flags],
+                [handle, o, d, a0, a1, s0, s1, flag, first, stride, out["t"], out["prim"], out["u"], out["v"],
+                 out["cost"], out["tests"], validate, flags],
                 device=dev,
             )
 

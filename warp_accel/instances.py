@@ -34,7 +34,7 @@ import numpy as np
 import warp as wp
 
 from . import parallel
-from .accel import INTERLEAVE_BLOCK, RAY_FLAG_MESSAGES, Accel, Hits, _Rays
+from .accel import INTERLEAVE_BLOCK, Accel, Hits, _Rays, interval_args, new_bad_ray_record, raise_for_bad_rays
 from .kernels import instances as K
 from .scene import Scene
 
@@ -459,15 +459,10 @@ class Instances:
         arrays = {k: wp.empty(n, dtype=dt, device=dev) for k, dt in
                   (("t", float), ("prim", int), ("instance", int), ("u", float), ("v", float), ("cost", int),
                    ("tests", int))}
-        flags = wp.zeros(n, dtype=wp.int8, device=dev) if validate else None
-        self.trace_device(rays.o, rays.d, rays.t0, rays.t1, any_hit, arrays, threads, flags=flags)
+        bad = new_bad_ray_record(dev) if validate else None
+        self.trace_device(rays.o, rays.d, rays.t0, rays.t1, any_hit, arrays, threads, flags=bad)
         if validate and n:
-            f = flags.numpy()
-            bad = np.flatnonzero(f)
-            if len(bad):
-                first = int(bad[0])
-                where = tuple(int(i) for i in np.unravel_index(first, rays.shape)) if len(rays.shape) > 1 else first
-                raise ValueError(f"{len(bad)} invalid rays; first: ray {where}: {RAY_FLAG_MESSAGES[int(f[first])]}")
+            raise_for_bad_rays(bad, rays)
         inst = arrays.pop("instance")
         base = rays.wrap(arrays)
         fields = {k: getattr(base, k) for k in ("t", "prim", "u", "v", "cost", "tests")}
@@ -484,13 +479,15 @@ class Instances:
                 out[k] = wp.empty(n, dtype=int, device=dev)
         validate = 0 if flags is None else 1
         if flags is None:
-            flags = wp.empty(1, dtype=wp.int8, device=dev)
+            flags = wp.empty(3, dtype=int, device=dev)
+        a0, s0 = interval_args(t0, dev)
+        a1, s1 = interval_args(t1, dev)
         block = int(INTERLEAVE_BLOCK)
         flag = 1 if any_hit else 0
 
         def launch(first, stride, count):
             wp.launch(kernel, count * block,
-                      [handle, o, d, t0, t1, flag, first, stride, out["t"], out["prim"], out["instance"], out["u"],
+                      [handle, o, d, a0, a1, s0, s1, flag, first, stride, out["t"], out["prim"], out["instance"], out["u"],
                        out["v"], out["cost"], out["tests"], validate, flags], device=dev)
 
         parallel.run_interleaved(launch, (n + block - 1) // block, threads if dev.is_cpu else 1)

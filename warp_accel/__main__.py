@@ -1,4 +1,4 @@
-"""Command line: python -m warp_accel {render,bench,info} ...  (see --help of each)."""
+"""Command line: python -m warp_accel {render,bench,info,params} ...  (see --help of each)."""
 
 import argparse
 import os
@@ -91,6 +91,13 @@ def cmd_bench(args):
     raise SystemExit(subprocess.call(cmd))
 
 
+def cmd_params(args):
+    import warp_accel as wa
+    from warp_accel.params import markdown_table
+
+    print(markdown_table({k: wa.accel._REGISTRY[k] for k in wa.kinds()}), end="")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m warp_accel", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -110,8 +117,9 @@ def main(argv=None):
     b.add_argument("--kinds", nargs="*")
     i = sub.add_parser("info", help="triangles, bounds, degenerate count, suggested structure")
     i.add_argument("mesh")
+    sub.add_parser("params", help="every kind's build parameters as a markdown table (the README's)")
     args = p.parse_args(argv)
-    {"render": cmd_render, "bench": cmd_bench, "info": cmd_info}[args.cmd](args)
+    {"render": cmd_render, "bench": cmd_bench, "info": cmd_info, "params": cmd_params}[args.cmd](args)
 
 
 if __name__ == "__main__":

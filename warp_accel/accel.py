@@ -303,14 +303,22 @@ class Accel:
 
     # ---- hooks for subclasses
     def _check_params(self):
-        """Raise ValueError/TypeError for bad parameters before anything runs."""
+        """Raise ValueError/TypeError for bad parameters before anything runs: unknown names, then each
+        declared parameter against its schema (subclasses add cross-parameter checks)."""
         unknown = set(self.params) - set(self.defaults())
         if unknown:
             raise TypeError(f"{self.kind}: unknown parameters {sorted(unknown)}; known: {sorted(self.defaults())}")
+        for name, p in self.schema().items():
+            p.check(self.kind, name, self.param(name))
+
+    @classmethod
+    def schema(cls) -> dict:
+        """name -> params.Param: every build parameter, declared once (type, range, default, doc)."""
+        return {}
 
     @classmethod
     def defaults(cls) -> dict:
-        return {}
+        return {k: p.default for k, p in cls.schema().items()}
 
     @classmethod
     def variants(cls) -> list:

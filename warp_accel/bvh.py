@@ -11,6 +11,7 @@ import warp as wp
 from .kernels import bvh as K
 
 from .accel import Accel, make_trace_kernel, register
+from .params import Param, check_budget
 
 BUILDERS = ("binned_sah", "sweep_sah", "median")
 # traversal -> (closest-hit query, any-hit query)
@@ -30,14 +31,6 @@ NODE_BYTES = 32
 WIDE_NODE_BYTES = 128
 
 
-def _is_int(x):
-    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
-
-
-def _is_number(x):
-    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
-
-
 @register("bvh")
 class BvhAccel(Accel):
     handle_type = K.BvhHandle
@@ -45,59 +38,35 @@ class BvhAccel(Accel):
     any_fn = K.bvh_any_hit
 
     @classmethod
-    def defaults(cls):
+    def schema(cls):
         return {
-            "builder": "binned_sah",
-            "traversal": "auto",  # closest and any-hit; or set any_traversal separately
-            "any_traversal": None,  # None: as traversal
-            # intersection : traversal cost, for the binary split decisions (Ct: a binary node) and for
-            # the 4-wide collapse (Ct: a wide node visit, ~ one watertight triangle test here, measured)
-            "cost_ratio": 1.0,
-            "max_leaf_size": 8,
-            "bins": 16,  # per axis, binned_sah (and sweep_sah below sweep_levels)
-            "sweep_levels": 64,  # sweep_sah: levels that use the exact sweep, deeper ones use bins
-            "max_depth": 48,  # <= the traversal stack (64)
-            "slices": None,  # partition work items per node (None: 1 on CPU, more on GPU)
-            "max_memory_bytes": 4 * 2**30,  # the build's peak (kept plus temporary arrays)
-            # update(mode="auto") rebuilds when a refit's SAH cost exceeds the last build's by this factor
-            "rebuild_growth": 1.3,
+            "builder": Param("binned_sah", "binary tree builder: binned SAH, exact sweep SAH (binned below "
+                             "sweep_levels), or median split", "str", choices=BUILDERS),
+            "traversal": Param("auto", "closest-hit traversal (and any-hit unless any_traversal is set); auto: "
+                               "wide4, the fastest measured for both", "str", choices=("auto",) + tuple(TRAVERSALS)),
+            "any_traversal": Param(None, "any-hit traversal; None: as traversal", "str",
+                                   choices=("auto",) + tuple(TRAVERSALS), none=True),
+            # Ct: a binary node, and for the collapse a wide node visit (~ one watertight test here, measured)
+            "cost_ratio": Param(1.0, "SAH intersection : traversal cost, for the binary splits and the 4-wide "
+                                "collapse", "number", lo=0.0, lo_open=True),
+            "max_leaf_size": Param(8, "most triangles per binary leaf", "int", lo=1, hi=1 << 16),
+            "bins": Param(16, "SAH bins per axis (binned_sah, and sweep_sah below sweep_levels)", "int", lo=2,
+                          hi=int(K.MAX_BINS)),
+            "sweep_levels": Param(64, "sweep_sah: levels that use the exact sweep; deeper ones bin", "int", lo=0,
+                                  hi=1 << 16),
+            "max_depth": Param(48, "deepest binary level (the traversal stack holds 64)", "int", lo=1,
+                               hi=int(K.STACK_SIZE)),
+            "slices": Param(None, "partition work items per node; None: 1 on the CPU, 4 on a GPU", "int", lo=1,
+                            hi=1024, none=True),
+            "max_memory_bytes": Param(4 * 2**30, "the build's peak (kept plus temporary arrays), checked before "
+                                      "allocating", "bytes"),
+            "rebuild_growth": Param(1.3, "update(mode='auto') rebuilds when a refit's SAH cost exceeds the last "
+                                    "build's by this factor", "number", lo=1.0),
         }
 
     def _check_params(self):
         super()._check_params()
-        b = self.param("builder")
-        if b not in BUILDERS:
-            raise ValueError(f"bvh: builder must be one of {BUILDERS}, got {b!r}")
-        for name in ("traversal", "any_traversal"):
-            t = self.param(name)
-            if name == "any_traversal" and t is None:
-                continue
-            if t != "auto" and t not in TRAVERSALS:
-                raise ValueError(f"bvh: {name} must be 'auto' or one of {tuple(TRAVERSALS)}, got {t!r}")
-        cr = self.param("cost_ratio")
-        if not _is_number(cr):
-            raise TypeError(f"bvh: cost_ratio must be a number, got {type(cr).__name__}")
-        if not (math.isfinite(cr) and cr > 0.0):
-            raise ValueError(f"bvh: cost_ratio must be positive and finite, got {cr!r}")
-        for name, lo, hi in (("max_leaf_size", 1, 1 << 16), ("bins", 2, int(K.MAX_BINS)),
-                             ("sweep_levels", 0, 1 << 16), ("max_depth", 1, int(K.STACK_SIZE))):
-            v = self.param(name)
-            if not _is_int(v):
-                raise TypeError(f"bvh: {name} must be an int, got {type(v).__name__}")
-            if not (lo <= v <= hi):
-                raise ValueError(f"bvh: {name} must be in [{lo}, {hi}], got {v}")
-        g = self.param("rebuild_growth")
-        if not _is_number(g) or not (math.isfinite(g) and g >= 1.0):
-            raise ValueError(f"bvh: rebuild_growth must be a finite number >= 1, got {g!r}")
-        s = self.param("slices")
-        if s is not None and (not _is_int(s) or not 1 <= s <= 1024):
-            raise ValueError(f"bvh: slices must be None or an int in [1, 1024], got {s!r}")
-        mem = self.param("max_memory_bytes")
-        if not _is_number(mem):
-            raise TypeError(f"bvh: max_memory_bytes must be a number, got {type(mem).__name__}")
-        need = self.build_bytes_estimate()
-        if need > mem:
-            raise ValueError(f"bvh: the build needs about {need} bytes > max_memory_bytes={mem}")
+        check_budget("bvh", self.build_bytes_estimate(), self.param("max_memory_bytes"), "the build (estimated peak)")
         # balanced halving must reach max_leaf_size within max_depth
         n = self.scene.num_triangles
         if self.keeps_wide() and (max(1, n) - 1) >> (31 - self.leaf_bits()) > 0:

@@ -9,6 +9,7 @@ import warp as wp
 from .kernels import kdtree as K
 
 from .accel import Accel, register
+from .params import Param, check_budget
 
 TRAVERSALS = {"stack": 0, "restart": 1}
 
@@ -42,26 +43,29 @@ class KdTreeAccel(Accel):
     any_fn = K.kdtree_any_hit_prescaled
 
     @classmethod
-    def defaults(cls):
+    def schema(cls):
         return {
-            # intersection : traversal cost, the lecture's 80:1. With clipping and the 8 + log2 N depth
-            # limit, 2 and 80 measured within noise (bunny 0.72x/0.79x, sponza 2.17x/2.13x, teapot
-            # 0.88x/0.88x warp_mesh, one thread); without them 80 built 7-8x duplication
-            "cost_ratio": 80.0,
-            "leaf_cost": 0.0,  # cost of visiting a leaf (in traversal steps), charged to each child
-            "empty_bonus": 0.2,  # SAH discount for a candidate with an empty side
-            "empty_cut": 0.1,  # split off an empty slab of at least this fraction of the extent first
-            "min_volume": 1e-9,  # small-volume stop, fraction of the root volume
-            # default round(8 + log2 N), at most the traversal stack: deeper trees (1.3 log2 N) traced no
-            # faster on the shared scenes but took up to 2x the build time and memory
-            "max_depth": None,
-            "max_ref_factor": 8.0,  # references (leaf entries) at most this many per triangle
-            "bins": 32,
-            # bound events of triangles clipped to the node box ("perfect splits"), else bboxes; tighter
-            # straddler bounds: fewer references and faster traces (bunny 0.70x -> 0.75x of warp_mesh)
-            "clip": True,
-            "traversal": "stack",  # "stack" (near/far) or "restart" (stackless kd-restart)
-            "max_memory_bytes": 2**32,
+            # the lecture's 80:1; with clipping and the 8 + log2 N depth limit, 2 and 80 measured within
+            # noise (bunny, sponza, teapot); without them 80 built 7-8x duplication
+            "cost_ratio": Param(80.0, "SAH intersection : traversal cost", "number", lo=0.0, lo_open=True),
+            "leaf_cost": Param(0.0, "cost of visiting a leaf (in traversal steps), charged to each child", "number",
+                               lo=0.0),
+            "empty_bonus": Param(0.2, "SAH discount for a candidate with an empty side", "number", lo=0.0, hi=1.0,
+                                 hi_open=True),
+            "empty_cut": Param(0.1, "split off an empty slab of at least this fraction of the extent first (1: "
+                               "never)", "number", lo=0.0, hi=1.0, lo_open=True),
+            "min_volume": Param(1e-9, "small-volume stop, fraction of the root volume", "number", lo=0.0),
+            "max_depth": Param(None, "deepest level; None: round(8 + log2 N) (deeper trees traced no faster on the "
+                               "shared scenes but took up to 2x the build time and memory)", "int", lo=0,
+                               hi=int(K.STACK_SIZE), none=True),
+            "max_ref_factor": Param(8.0, "references (leaf entries) at most this many per triangle", "number",
+                                    lo=1.0),
+            "bins": Param(32, "SAH bins per axis", "int", lo=2, hi=1024),
+            "clip": Param(True, "bound events of triangles clipped to the node box (perfect splits), else of "
+                          "their boxes", "bool"),
+            "traversal": Param("stack", "near/far with a stack, or the stackless kd-restart", "str",
+                               choices=tuple(sorted(TRAVERSALS))),
+            "max_memory_bytes": Param(2**32, "the build's peak, checked before each level allocates", "bytes"),
         }
 
     @classmethod
@@ -82,42 +86,13 @@ class KdTreeAccel(Accel):
     def _check_params(self):
         super()._check_params()
         p = self.param
-        for name in ("cost_ratio", "leaf_cost", "empty_bonus", "empty_cut", "min_volume", "max_ref_factor"):
-            v = p(name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise TypeError(f"kdtree: {name} must be a finite number, got {v!r}")
-        if p("cost_ratio") <= 0:
-            raise ValueError("kdtree: cost_ratio must be > 0")
-        if p("leaf_cost") < 0:
-            raise ValueError("kdtree: leaf_cost must be >= 0")
-        if not 0.0 <= p("empty_bonus") < 1.0:
-            raise ValueError("kdtree: empty_bonus must be in [0, 1)")
-        if not 0.0 < p("empty_cut") <= 1.0:
-            raise ValueError("kdtree: empty_cut must be in (0, 1] (1 disables the cut-off)")
-        if p("min_volume") < 0:
-            raise ValueError("kdtree: min_volume must be >= 0")
-        if p("max_ref_factor") < 1.0:
-            raise ValueError("kdtree: max_ref_factor must be >= 1")
-        b = p("bins")
-        if isinstance(b, bool) or not isinstance(b, int) or not 2 <= b <= 1024:
-            raise ValueError(f"kdtree: bins must be an int in [2, 1024], got {b!r}")
-        d = p("max_depth")
-        if d is not None and (isinstance(d, bool) or not isinstance(d, int) or not 0 <= d <= K.STACK_SIZE):
-            raise ValueError(f"kdtree: max_depth must be an int in [0, {K.STACK_SIZE}] (the traversal stack), got {d!r}")
-        if p("traversal") not in TRAVERSALS:
-            raise ValueError(f"kdtree: traversal must be one of {sorted(TRAVERSALS)}, got {p('traversal')!r}")
         m = p("max_memory_bytes")
-        if isinstance(m, bool) or not isinstance(m, int) or m <= 0:
-            raise TypeError(f"kdtree: max_memory_bytes must be a positive int, got {m!r}")
         # worst case the limits allow: every level at max_ref_factor references per triangle
         n = self.scene.num_triangles
         max_refs = int(p("max_ref_factor") * n)
         worst = 36 * n + max_refs * _BUILD_BYTES_PER_REF + 2 * max_refs * _BUILD_BYTES_PER_NODE
-        if worst > m:
-            raise ValueError(
-                f"kdtree: max_ref_factor={p('max_ref_factor')} allows up to {worst} bytes for {n} triangles, "
-                f"over max_memory_bytes={m}; lower max_ref_factor or raise max_memory_bytes"
-            )
+        check_budget("kdtree", worst, m, f"the worst case max_ref_factor={p('max_ref_factor')} allows for {n} "
+                     f"triangles", lower="max_ref_factor")
 
     def _modules(self):
         return [K]

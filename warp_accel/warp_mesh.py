@@ -6,6 +6,7 @@ from .kernels import warp_mesh as K
 import warp as wp
 
 from .accel import Accel, register
+from .params import Param
 
 
 @register("warp_mesh")
@@ -16,15 +17,18 @@ class WarpMeshAccel(Accel):
     rebuild_on_load = True  # wp.Mesh lives in native memory: pickling rebuilds it (deterministic)
 
     @classmethod
-    def defaults(cls):
-        # interval="exact": the reference, tmin <= t < tmax exactly on the float64 plane-distance t;
-        # "warp": Warp's own calls as a user writes them (no tmin; Warp's t; what speed is compared to)
-        return {"bvh_constructor": "sah", "bvh_leaf_size": None, "interval": "exact"}
+    def schema(cls):
+        return {
+            "bvh_constructor": Param("sah", "wp.Mesh's BVH builder", "str", choices=("sah", "median", "lbvh")),
+            "bvh_leaf_size": Param(None, "wp.Mesh's leaf size; None: Warp's default", "int", lo=1, none=True),
+            # "exact": the reference; "warp": Warp's own calls as a user writes them (what speed is compared to)
+            "interval": Param("exact", "exact: tmin <= t < tmax applied exactly to the float64 plane-distance t "
+                              "(the reference); warp: Warp's own query and t (the speed reference)", "str",
+                              choices=("exact", "warp")),
+        }
 
     def _check_params(self):
         super()._check_params()
-        if self.param("interval") not in ("exact", "warp"):
-            raise ValueError(f"warp_mesh: interval must be 'exact' or 'warp', got {self.param('interval')!r}")
         if self.triangle_test != "watertight":
             raise ValueError("warp_mesh uses Warp's own triangle test; triangle_test='fast' does not apply")
 

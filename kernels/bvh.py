@@ -1470,6 +1470,7 @@ def traverse_ordered(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: 
     sp = int(0)
     i = int(0)
     steps = int(0)
+    done = bool(False)
     while steps < h.num_nodes:
         steps += 1
         node = h.nodes[i]
@@ -1507,8 +1508,11 @@ def traverse_ordered(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: 
             if st_t[sp] <= best.t * SLAB_PAD:  # the entry t is rounded: compare as ray_box does
                 nxt = st_i[sp]
         if nxt < 0:
+            done = True
             break
         i = nxt
+    if not done:
+        best.capped = 1  # every node is visited at most once: never expected
     return finish(h, best)
 
 
@@ -1531,7 +1535,10 @@ def traverse_heap(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int
     ht[0] = rb[0]
     hn[0] = 0
     steps = int(0)
-    while hsize > 0 and steps < h.num_nodes:
+    while hsize > 0:
+        if steps >= h.num_nodes:
+            best.capped = 1  # every node is pushed at most once: never expected
+            break
         steps += 1
         # pop the minimum
         t_top = ht[0]

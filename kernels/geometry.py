@@ -47,6 +47,7 @@ class Hit:
     v: float
     cost: int
     tests: int
+    capped: int  # 1: a traversal loop reached its step cap, the result may be incomplete (never expected)
 
 
 @wp.struct
@@ -202,7 +203,8 @@ def ray_interval(tmins: wp.array(dtype=float), tmaxs: wp.array(dtype=float), tmi
 @wp.func
 def record_bad_ray(o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, i: int, bad: wp.array(dtype=int)):
     """Validation inside the trace kernels: bad[0] counts invalid rays, bad[1] keeps the first one's
-    index, bad[2] its ray_flag code (written by that ray alone once bad[1] has settled: see trace)."""
+    index, bad[2] its ray_flag code (filled in afterwards by bad_ray_code); bad[3] counts rays whose
+    traversal reached a step cap (Hit.capped)."""
     if ray_flag(o, d, tmin, tmax) != 0:
         wp.atomic_add(bad, 0, 1)
         wp.atomic_min(bad, 1, i)
@@ -226,6 +228,7 @@ def empty_hit() -> Hit:
     h.v = 0.0
     h.cost = 0
     h.tests = 0
+    h.capped = 0
     return h
 
 

@@ -87,6 +87,7 @@ class InstanceHit:
     v: float
     cost: int
     tests: int
+    capped: int  # as geometry.Hit.capped
 
 
 @wp.func
@@ -99,6 +100,7 @@ def empty_instance_hit() -> InstanceHit:
     h.v = 0.0
     h.cost = 0
     h.tests = 0
+    h.capped = 0
     return h
 
 
@@ -379,7 +381,10 @@ def _make_query(H, bottom_fn, any_hit: int, module):
         sp = int(0)
         cur = h.top.root
         steps = int(0)
-        while steps < h.top.num_nodes:
+        while True:
+            if steps >= h.top.num_nodes:
+                res.capped = 1  # every node is visited at most once: never expected
+                break
             steps += 1
             have = int(0)
             nxt = int(0)
@@ -392,6 +397,7 @@ def _make_query(H, bottom_fn, any_hit: int, module):
                 sub = bottom_fn(h.bottoms[h.top.leaf_bottom[j]], oo, dd * s, tmin / s, best_t / s)
                 res.cost += sub.cost
                 res.tests += sub.tests
+                res.capped = res.capped | sub.capped
                 if sub.prim != -1:
                     best_t = sub.t * s
                     res.prim = sub.prim
@@ -541,6 +547,8 @@ def make_instances_trace_kernel(handle_type, closest, anyq, block: int):
         out_t[i] = h.t * s
         out_prim[i] = h.prim
         out_inst[i] = h.instance
+        if h.capped != 0:
+            wp.atomic_add(bad, 3, 1)
         out_u[i] = h.u
         out_v[i] = h.v
         out_cost[i] = h.cost + h.tests

@@ -881,6 +881,8 @@ def kdtree_stack(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) ->
         node = st_node[sp]
         tn = st_tn[sp]
         tf = st_tf[sp]
+    if steps >= MAX_STEPS:
+        best.capped = 1  # the safety cap (see MAX_STEPS): never expected
     best.cost = best.cost + steps
     if best.prim < 0:
         best.t = INF
@@ -1071,6 +1073,8 @@ def kdtree_restart(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) 
         b = one << wp.int64(deepest)
         trail = (path & (b - one)) | b
         tlen = deepest + 1
+    if steps >= MAX_STEPS:
+        best.capped = 1  # the safety cap (see MAX_STEPS): never expected
     best.cost = best.cost + steps
     if best.prim < 0:
         best.t = INF

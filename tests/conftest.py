@@ -71,8 +71,9 @@ def trace_pair(scene, kind, params, origins, directions, tmin=0.0, tmax=np.inf, 
     a structure already made for ``scene`` (e.g. refitted to it) instead of a build."""
     accel = accel if accel is not None else build_cached(scene, kind, "cpu", **params)
     ref = build_cached(scene, "brute_force", "cpu", triangle_test=params.get("triangle_test", "watertight"))
-    return (accel.trace(origins, directions, tmin, tmax, any_hit=any_hit),
-            ref.trace(origins, directions, tmin, tmax, any_hit=any_hit))
+    hits = accel.trace(origins, directions, tmin, tmax, any_hit=any_hit)
+    assert hits.capped == 0, f"{kind} {params}: {hits.capped} rays reached a traversal step cap"
+    return hits, ref.trace(origins, directions, tmin, tmax, any_hit=any_hit)
 
 
 def outside_own_box(scene, o, d, t, prim):

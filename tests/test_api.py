@@ -370,3 +370,20 @@ def test_load_scene_keeps_meshes(tmp_path):
     (tmp_path / "points.ply").write_bytes(trimesh.PointCloud(np.random.rand(10, 3)).export(file_type="ply"))
     with pytest.raises(ValueError, match="points.ply"):
         wa.load_scene(tmp_path / "points.ply")
+
+
+@pytest.mark.parametrize("traversal", ["ordered", "heap"])
+def test_step_cap_is_reported_not_hidden(traversal):
+    """A traversal stopped by its step cap says so: hits.capped, stats["capped_rays"], a RuntimeWarning
+    (an error in this suite). Forced here by lowering the bound the cap is derived from."""
+    from warp_accel.scenes.procedural import icosphere
+
+    v, f = icosphere(2)
+    accel = wa.build(wa.Scene(v, f), "bvh", traversal=traversal)
+    o = np.tile(np.float32([0.01, 0.02, 5.0]), (16, 1))
+    d = np.tile(np.float32([0.0, 0.0, -1.0]), (16, 1))
+    assert accel.trace(o, d).capped == 0
+    accel.handle.num_nodes = 2  # the cap: far fewer node visits than the walk needs
+    with pytest.warns(RuntimeWarning, match="step cap"):
+        hits = accel.trace(o, d)
+    assert hits.capped == 16 and accel.stats["capped_rays"] == 16

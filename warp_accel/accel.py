@@ -53,6 +53,7 @@ class Hits:
     normal: np.ndarray = None  # (..., 3) unit geometric normal; only when asked (fields=)
     point: np.ndarray = None  # (..., 3) hit point on the triangle, from the barycentrics
     geom_id: np.ndarray = None  # mesh id of the hit triangle (scene.mesh_ids), -1 on a miss
+    capped: int = 0  # rays whose traversal reached a step cap (a safety bound; never expected)
 
     @property
     def visits(self):
@@ -129,6 +130,8 @@ def make_trace_kernel(handle_type, closest_fn, any_fn):
         out_v[i] = h.v
         out_cost[i] = h.cost + h.tests
         out_tests[i] = h.tests
+        if h.capped != 0:
+            wp.atomic_add(bad, 3, 1)
 
     return trace_kernel
 
@@ -251,8 +254,22 @@ def interval_args(t, device):
 
 
 def new_bad_ray_record(device):
-    """The 3-int validation record of a trace kernel: count, first index (starts at int32 max), code."""
-    return wp.array([0, 2**31 - 1, 0], dtype=int, device=device)
+    """The 4-int record of a trace kernel: invalid rays, the first one's index (starts at int32 max),
+    its code; rays whose traversal reached a step cap (geometry.record_bad_ray)."""
+    return wp.array([0, 2**31 - 1, 0, 0], dtype=int, device=device)
+
+
+def note_capped(accel, record) -> int:
+    """Rays of the last trace whose traversal reached a step cap: counted in stats, warned about
+    (a cap is a safety bound that correct traversals never reach; their result may be incomplete)."""
+    capped = int(record.numpy()[3])
+    if capped:
+        import warnings
+
+        accel.stats["capped_rays"] = accel.stats.get("capped_rays", 0) + capped
+        warnings.warn(f"{accel.kind}: {capped} rays reached a traversal step cap; their results may be incomplete",
+                      RuntimeWarning, stacklevel=3)
+    return capped
 
 
 def raise_for_bad_rays(bad, rays):
@@ -462,7 +479,7 @@ class Accel:
                 tests=wp.empty(n, dtype=int, device=dev),
             )
         bad = new_bad_ray_record(dev) if validate else None
-        self.trace_device(rays.o, rays.d, rays.t0, rays.t1, any_hit, arrays, threads, flags=bad)
+        capped = self.trace_device(rays.o, rays.d, rays.t0, rays.t1, any_hit, arrays, threads, flags=bad)
         if validate and n:
             raise_for_bad_rays(bad, rays)
         if extra:
@@ -478,8 +495,11 @@ class Accel:
         if out is not None:
             for k in extra:
                 setattr(out, k, arrays[k])
+            out.capped = capped
             return out
-        return rays.wrap(arrays)
+        hits = rays.wrap(arrays)
+        hits.capped = capped
+        return hits
 
     def trace_device(self, o, d, t0, t1, any_hit, out, threads=None, flags=None):
         """Traces rays already on the device into ``out`` (dict of t, prim, u, v, cost and optionally
@@ -495,7 +515,7 @@ class Accel:
             out["tests"] = wp.empty(n, dtype=int, device=dev)
         validate = 0 if flags is None else 1
         if flags is None:
-            flags = wp.empty(3, dtype=int, device=dev)
+            flags = new_bad_ray_record(dev)
         a0, s0 = interval_args(t0, dev)
         a1, s1 = interval_args(t1, dev)
         block = int(INTERLEAVE_BLOCK)
@@ -512,6 +532,7 @@ class Accel:
 
         parallel.run_interleaved(launch, n_blocks, threads if dev.is_cpu else 1)
         wp.synchronize_device(dev)
+        return note_capped(self, flags)
 
     def __repr__(self):
         return f"<{self.kind} on {self.scene!r}, {self.stats.get('memory_bytes', 0) / 2**20:.2f} MiB>"

@@ -34,7 +34,8 @@ import numpy as np
 import warp as wp
 
 from . import parallel
-from .accel import INTERLEAVE_BLOCK, Accel, Hits, _Rays, interval_args, new_bad_ray_record, raise_for_bad_rays
+from .accel import (INTERLEAVE_BLOCK, Accel, Hits, _Rays, interval_args, new_bad_ray_record, note_capped,
+                    raise_for_bad_rays)
 from .kernels import instances as K
 from .scene import Scene
 
@@ -460,13 +461,13 @@ class Instances:
                   (("t", float), ("prim", int), ("instance", int), ("u", float), ("v", float), ("cost", int),
                    ("tests", int))}
         bad = new_bad_ray_record(dev) if validate else None
-        self.trace_device(rays.o, rays.d, rays.t0, rays.t1, any_hit, arrays, threads, flags=bad)
+        capped = self.trace_device(rays.o, rays.d, rays.t0, rays.t1, any_hit, arrays, threads, flags=bad)
         if validate and n:
             raise_for_bad_rays(bad, rays)
         inst = arrays.pop("instance")
         base = rays.wrap(arrays)
         fields = {k: getattr(base, k) for k in ("t", "prim", "u", "v", "cost", "tests")}
-        return InstanceHits(**fields, instance=_wrap_one(rays, inst))
+        return InstanceHits(**fields, instance=_wrap_one(rays, inst), capped=capped)
 
     def trace_device(self, o, d, t0, t1, any_hit, out, threads=None, flags=None):
         """Rays already on the device into ``out`` (dict of t, prim, instance, u, v, cost[, tests]
@@ -479,7 +480,7 @@ class Instances:
                 out[k] = wp.empty(n, dtype=int, device=dev)
         validate = 0 if flags is None else 1
         if flags is None:
-            flags = wp.empty(3, dtype=int, device=dev)
+            flags = new_bad_ray_record(dev)
         a0, s0 = interval_args(t0, dev)
         a1, s1 = interval_args(t1, dev)
         block = int(INTERLEAVE_BLOCK)
@@ -492,6 +493,7 @@ class Instances:
 
         parallel.run_interleaved(launch, (n + block - 1) // block, threads if dev.is_cpu else 1)
         wp.synchronize_device(dev)
+        return note_capped(self, flags)
 
     def __repr__(self):
         return (f"<instances of {self.bottom_kind}: {self.num_instances} instances of {len(self.bottoms)} structures, "

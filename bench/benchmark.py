@@ -893,7 +893,9 @@ def _status(t):
     return f"{t['figure']} {'met' if t['met'] else '**missed**'}"
 
 
-def markdown(result):
+def markdown(result, summary_only=False):
+    """The results as markdown, from the JSON alone; ``summary_only``: without the per-scene tables
+    (what the README shows)."""
     meta = result["meta"]
     p = meta["protocol"]
     th = meta["threads_all"]
@@ -961,6 +963,8 @@ def markdown(result):
         L.append("Below the targets' scope: " + ", ".join(f"{e['scene']} ({e['triangles']:,} triangles)"
                                                       for e in tg["excluded"]) + ".")
     L.append("")
+    if summary_only:
+        return "\n".join(L) + "\n"
     # ---- per scene
     for sc in result["scenes"]:
         nv = len(sc["views"])

@@ -279,6 +279,42 @@ def run_dynamic(kinds=None, frames=4, sheet_res=64, copies=4, width=64, height=4
             for a in default_animations(frames, sheet_res, copies, mesh)]
 
 
+def markdown(res, command=None):
+    """The dynamic-scene tables from the JSON alone."""
+    meta = res.get("meta", {}) if isinstance(res, dict) else {}
+    anims = res["animations"] if isinstance(res, dict) else res
+    L = []
+    if command or meta.get("command"):
+        L += ["```", command or meta["command"], "```", ""]
+    if meta:
+        L += [f"Device `{meta['device']}`, Warp {meta['warp']}, commit {meta['commit']}, {meta['date']}; "
+              f"per frame: the update (rebuild, or refit / update(mode='auto') of one structure built at frame 0; "
+              f"the vertex upload excluded) and a trace of the same primary rays with all threads; medians over "
+              f"the timed frames (frame 0 is a warm-up). Break-even: rays per frame above which a row beats "
+              f"`wp.Mesh.refit()` + its trace (build + N ray = refit + N ray_refit).", ""]
+    hdr = ["animation", "kind", "mode", "update ms", "trace ms", "MRay/s", "break-even vs wp.Mesh refit",
+           "last refit: SAH growth, trace ×rebuild", "errors"]
+    L += ["| " + " | ".join(hdr) + " |", "|" + "---|" * len(hdr)]
+    for a in anims:
+        first = True
+        for r in a["rows"]:
+            name = f"{a['animation']} ({a['triangles']:,} tris, {a['rays_per_frame']:,} rays)" if first else ""
+            first = False
+            if "error" in r:
+                L.append(f"| {name} | {r['kind']} | {r['mode']} | failed: {r['error_short']} | | | | | |")
+                continue
+            be = r["break_even"] if r["break_even_rays"] is None else f"{r['break_even']} {r['break_even_rays']:,.0f}"
+            q = "-"
+            if r.get("sah_growth_last") is not None:
+                tv = r.get("trace_vs_rebuild_last")
+                q = f"{r['sah_growth_last']:.2f}, {tv:.2f}x" if tv is not None else f"{r['sah_growth_last']:.2f}"
+                if r.get("updates"):
+                    q += f" ({sum(u != 'refit' for u in r['updates'])} rebuilt)"
+            L.append(f"| {name} | {r['kind']} | {r['mode']} | {r['build_ms']:.2f} | {r['trace_ms']:.2f} | "
+                     f"{r['mrays']:.2f} | {be} | {q} | {r['ours_wrong']} |")
+    return "\n".join(L) + "\n"
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=4)
@@ -294,11 +330,20 @@ def main(argv=None):
     a = ap.parse_args(argv)
     if a.frames < 2:
         raise SystemExit("--frames must be >= 2 (frame 0 is a warm-up)")
-    res = run_dynamic(a.kinds, a.frames, a.sheet_res, a.copies, a.width, a.height, a.repeats, a.device, a.mesh)
+    anims = run_dynamic(a.kinds, a.frames, a.sheet_res, a.copies, a.width, a.height, a.repeats, a.device, a.mesh)
+    from benchmark import git_commit
+
+    meta = {"command": "python bench/dynamic.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+            "device": a.device, "warp": wp.config.version, "commit": git_commit(),
+            "date": time.strftime("%Y-%m-%d %H:%M")}
+    res = {"meta": meta, "animations": anims}
     os.makedirs(a.out, exist_ok=True)
     with open(os.path.join(a.out, "dynamic.json"), "w") as f:
         json.dump(res, f, indent=1)
-    log(f"wrote {a.out}/dynamic.json")
+    with open(os.path.join(a.out, "dynamic.md"), "w") as f:
+        f.write(markdown(res))
+    print(markdown(res))
+    log(f"wrote {a.out}/dynamic.json and dynamic.md")
 
 
 if __name__ == "__main__":

@@ -25,3 +25,18 @@ def test_readme_use_snippets_run(tmp_path):
     path = tmp_path / "readme_use.py"
     path.write_text("\n\n".join(f"# ---- README Use, block {i + 1}\n{b}" for i, b in enumerate(use_blocks())))
     runpy.run_path(str(path), run_name="readme_use")
+
+
+def test_generated_blocks_are_current():
+    """Every table between <!-- generated:NAME --> markers is what bench/readme_tables.py makes from the
+    committed JSON: no hand-typed or stale numbers."""
+    import sys
+
+    root = os.path.dirname(README)
+    sys.path.insert(0, os.path.join(root, "bench"))
+    import readme_tables
+
+    text = open(README, encoding="utf-8").read()
+    new, names = readme_tables.regenerate(text)
+    assert "benchmark" in names
+    assert new == text, "README generated blocks are stale: run python bench/readme_tables.py"

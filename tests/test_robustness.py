@@ -7,6 +7,7 @@ other projects' tests and our own bug reports showed to be hard:
 - rays in the face planes of a closed box (upper and lower faces), an Embree-style closed sphere far
   from the origin, a small dense object seen from 1e3..3e6 scene sizes away;
 - interval ends at the hit (tmax = t_hit, nextafter(t_hit), tmin = nextafter(t_hit), tmin == tmax);
+- triangles lying exactly in the structure's own planes; duplicate, reversed and coincident triangles;
 - direction lengths from 1e-30 to 1e30;
 - a seeded fuzz over lattice scenes (integer vertices, lattice origins, small integer directions).
 """
@@ -192,6 +193,84 @@ def test_origins_on_declared_planes(kind, params, closed_box, interval_scene):
             planes = [np.float32([0.0, 1.0, 2.0])] * 3
         o, d = plane_rays(scene, planes, rng)
         assert_exact(scene, kind, params, o, d, label=scene.name)
+
+
+def in_plane_triangles(planes, lo, hi, rng, per_axis=6):
+    """Small triangles lying exactly in the given planes (inside [lo, hi]), one per picked plane."""
+    tris = []
+    for a in range(3):
+        p = np.asarray(planes[a], np.float32)
+        p = p[(p > lo[a]) & (p < hi[a])]
+        for x in p[np.linspace(0, len(p) - 1, min(per_axis, len(p))).astype(int)] if len(p) else []:
+            c = rng.uniform(lo + 0.2 * (hi - lo), hi - 0.2 * (hi - lo)).astype(np.float32)
+            e = 0.05 * float(np.max(hi - lo))
+            t = np.tile(c, (3, 1))
+            b, q = (a + 1) % 3, (a + 2) % 3
+            t[1, b] += e
+            t[2, q] += e
+            t[:, a] = x
+            tris.append(t)
+    return tris
+
+
+@pytest.mark.parametrize("kind,params", VARIANTS)
+def test_triangles_lying_in_declared_planes(kind, params, interval_scene):
+    """Triangles lying exactly in the structure's own cell / split planes / node faces. The planes
+    depend on the scene, so the in-plane triangles are added and the structure rebuilt until its
+    planes hold them (a fixpoint, reached in a step or two); rays aimed at them, and grazing ones."""
+    rng = np.random.default_rng(21)
+    lo, hi = interval_scene.bounds
+    base_v, base_f = interval_scene.vertices, interval_scene.faces
+    planes = build_cached(interval_scene, kind, "cpu", **params).planes()
+    scene, lying = interval_scene, 0
+    for step in range(4):
+        tris = in_plane_triangles(planes, lo, hi, rng)
+        if not tris:
+            pytest.fail(f"{kind} declares no planes inside its scene")
+        v = np.concatenate([base_v] + tris)
+        f = np.concatenate([base_f, len(base_v) + np.arange(3 * len(tris)).reshape(-1, 3)])
+        scene = scene_of(v, f, f"in_planes{step}")
+        accel = wa.build(scene, kind, **params)
+        planes = accel.planes()
+        t = np.stack(tris)
+        lying = sum(int(np.isin(t[i, 0, a], planes[a])) for i in range(len(t)) for a in range(3)
+                    if np.all(t[i, :, a] == t[i, 0, a]))
+        if lying == len(tris):
+            break
+    # grids and BVHs reach the fixpoint; a kd-tree re-chooses its splits (some at the new triangles)
+    assert lying >= 1, f"none of {len(tris)} triangles lies in {kind}'s planes"
+    t = np.stack(tris).astype(np.float64)
+    centers = t.mean(axis=1)
+    o = (centers + rng.normal(size=centers.shape) * float(np.max(hi - lo))).astype(np.float32)
+    d = (centers - o).astype(np.float32)
+    o2 = centers.astype(np.float32).copy()  # rays in the triangles' planes, through their centres
+    d2 = rng.normal(size=centers.shape).astype(np.float32)
+    for i, tri in enumerate(np.stack(tris)):
+        a = int(np.flatnonzero(np.all(tri == tri[0], axis=0))[0])
+        d2[i, a] = 0.0
+        o2[i] = (centers[i] - 0.5 * d2[i]).astype(np.float32)
+        o2[i, a] = tri[0, a]
+    assert_exact(scene, kind, params, np.concatenate([o, o2]), np.concatenate([d, d2]), label="in-plane triangles")
+
+
+@pytest.mark.parametrize("kind,params", VARIANTS)
+def test_duplicate_and_coincident_triangles(kind, params):
+    """Every triangle twice (same winding, and reversed), and overlapping coplanar triangles: ties at
+    the same t; a structure may report either triangle of a tie, never another t."""
+    v, f = icosphere(2)
+    rng = np.random.default_rng(8)
+    shift = np.float32([0.0, 0.0, 0.0])
+    quad_v = np.float32([[-2, -2, 1.5], [2, -2, 1.5], [2, 2, 1.5], [-2, 2, 1.5], [-1, -3, 1.5], [3, 1, 1.5],
+                         [-1, 3, 1.5]])
+    quad_f = np.int32([[0, 1, 2], [0, 2, 3], [4, 5, 6]])  # the third overlaps the first two
+    verts = np.concatenate([v + shift, quad_v])
+    faces = np.concatenate([f, f, f[:, ::-1], quad_f + len(v), quad_f + len(v)])
+    scene = scene_of(verts, faces, "duplicates")
+    o = rng.uniform(-3, 3, (600, 3)).astype(np.float32)
+    d = (rng.uniform(-0.5, 0.5, (600, 3)) - o).astype(np.float32)
+    o[:200, 2] = 4.0  # from above the coplanar overlap, straight down through it
+    d[:200] = np.float32([0.0, 0.0, -1.0])
+    assert_exact(scene, kind, params, o, d, label="duplicates")
 
 
 # --------------------------------------------------------------------------- precision and scale

@@ -255,9 +255,9 @@ def plane_distance_f64(ray: Ray, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3) -> float
 
 
 @wp.func
-def intersect_watertight(ray: Ray, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, tmin: float, tmax: float):
-    """Woop, Benthin, Wald 2013. Returns (t, u, v); t = +inf on a miss; a hit needs tmin <= t < tmax.
-    Edge/vertex cases (a zero barycentric) are redone in float64, so shared edges never leak."""
+def watertight_edges(ray: Ray, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3) -> wp.vec3:
+    """The watertight test's three edge functions (U, V, W) of a triangle in the ray's sheared frame
+    (Woop, Benthin, Wald 2013): the inside decision of every query that must not leak."""
     a = v0 - ray.o
     b = v1 - ray.o
     c = v2 - ray.o
@@ -280,9 +280,17 @@ def intersect_watertight(ray: Ray, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, tmin: 
     byd = wp.float64(by)
     axd = wp.float64(ax)
     ayd = wp.float64(ay)
-    uu = float(cxd * byd - cyd * bxd)
-    vv = float(axd * cyd - ayd * cxd)
-    ww = float(bxd * ayd - byd * axd)
+    return wp.vec3(float(cxd * byd - cyd * bxd), float(axd * cyd - ayd * cxd), float(bxd * ayd - byd * axd))
+
+
+@wp.func
+def intersect_watertight(ray: Ray, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, tmin: float, tmax: float):
+    """Woop, Benthin, Wald 2013. Returns (t, u, v); t = +inf on a miss; a hit needs tmin <= t < tmax.
+    The edge functions are exact-rounded float64 determinants, so shared edges never leak."""
+    e = watertight_edges(ray, v0, v1, v2)
+    uu = e[0]
+    vv = e[1]
+    ww = e[2]
     miss = wp.vec3(INF, 0.0, 0.0)
     if (uu < 0.0 or vv < 0.0 or ww < 0.0) and (uu > 0.0 or vv > 0.0 or ww > 0.0):
         return miss

@@ -581,3 +581,29 @@ class BvhAccel(Accel):
         self.stats["refit_sah_growth"] = sah / self.stats["build_tree_sah_cost"]
         self.stats["refit_seconds"] = seconds
         self.stats["refits"] = self.stats.get("refits", 0) + 1
+
+    # ---------------------------------------------------------------- point and counting queries
+    def closest_point(self, points, max_dist=np.inf, threads=None):
+        """Nearest point on the mesh for each point (..., 3): distance, prim, u, v, point (see
+        warp_accel.queries.closest_point)."""
+        from . import queries
+
+        return queries.closest_point(self, points, max_dist=max_dist, threads=threads)
+
+    def count_hits(self, origins, directions, tmin=0.0, tmax=np.inf, threads=None):
+        """Triangles each ray crosses in [tmin, tmax), each counted once (warp_accel.queries.count_hits)."""
+        from . import queries
+
+        return queries.count_hits(self, origins, directions, tmin=tmin, tmax=tmax, threads=threads)
+
+    def contains(self, points, allow_open=False, threads=None):
+        """Inside / outside of a closed mesh by ray parity with a tie rule (warp_accel.queries.contains)."""
+        from . import queries
+
+        return queries.contains(self, points, allow_open=allow_open, threads=threads)
+
+    def signed_distance(self, points, max_dist=np.inf, allow_open=False, threads=None):
+        """Distance to the mesh, negative inside (warp_accel.queries.signed_distance)."""
+        from . import queries
+
+        return queries.signed_distance(self, points, max_dist=max_dist, allow_open=allow_open, threads=threads)

@@ -19,6 +19,7 @@ size by its transform; instance k is a bunny with probability --bunny-fraction. 
 ~37 M triangles); --max-flat-triangles does so automatically."""
 
 import argparse
+import json
 import os
 import platform
 import statistics
@@ -33,9 +34,11 @@ wp.config.log_level = wp.LOG_WARNING
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(_HERE))
+sys.path.insert(0, _HERE)
 
 import warp_accel as wa  # noqa: E402
 from warp_accel import rays as R  # noqa: E402
+from benchmark import git_commit  # noqa: E402
 
 MESHES = ("stanford_bunny.ply", "utah_teapot.ply")
 
@@ -139,7 +142,7 @@ def main(argv=None):
     ap.add_argument("--no-flat", action="store_true", help="skip the flattened scene")
     ap.add_argument("--max-flat-triangles", type=int, default=40_000_000)
     ap.add_argument("--flat-max-memory-gib", type=float, default=4.0, help="max_memory_bytes of the flattened bvh")
-    ap.add_argument("--out", default="out/instances.md", help="Markdown file (a directory gets instances.md)")
+    ap.add_argument("--out", default="out/instances", help="directory for instances.json and instances.md")
     args = ap.parse_args(argv)
     if args.instances < 1:
         ap.error("--instances must be >= 1")
@@ -255,47 +258,63 @@ def main(argv=None):
 
     mem_top = inst.stats["memory_bytes"]
     mem_bottoms = inst.stats["bottom_memory_bytes"]
-    lines = []
-    lines.append(f"Device `{dev}` ({platform.machine()}), Warp {wp.__version__}; {args.instances} instances "
-                 f"({counts[0]} x {meshes[0].name}, {counts[1]} x {meshes[1].name}; {tris:,} triangles instanced) "
-                 f"of `{args.kind}` bottoms; {args.width}x{args.height} primary rays; one thread, median of "
-                 f"{args.repeats} runs; the same rays for both rows.")
-    lines.append("")
-    lines.append("| scene | build s | memory MiB | primary MRay/s 1T | shadow MRay/s 1T | hit/miss differ p/s |")
-    lines.append("|---|---|---|---|---|---|")
     sh = ray_sets[1].name
-    lines.append(f"| instanced (top {top_build * 1e3:.2f} ms + bottoms {bottom_build:.3f} s) "
-                 f"| {top_build + bottom_build:.3f} "
-                 f"| {fmt_mib(mem_top + mem_bottoms)} (top {fmt_mib(mem_top)}) "
-                 f"| {speeds[('instanced', 'primary')]:.3f} | {speeds[('instanced', sh)]:.3f} | - |")
-    if flat_accel is not None:
-        fb = flat_accel.stats["build_seconds"]
-        fm = flat_accel.stats["memory_bytes"]
-        lines.append(f"| flattened bvh ({flat.num_triangles:,} tris; + {flatten_s:.2f} s flattening) | {fb:.3f} "
-                     f"| {fmt_mib(fm)} | {speeds[('flattened', 'primary')]:.3f} | {speeds[('flattened', sh)]:.3f} "
-                     f"| {agree['primary']}/{agree[sh]} |")
-        lines.append("")
-        lines.append(f"Instanced / flattened: memory {(mem_top + mem_bottoms) / fm:.4f}x, build "
-                     f"{(top_build + bottom_build) / fb:.3f}x, primary speed "
-                     f"{speeds[('instanced', 'primary')] / speeds[('flattened', 'primary')]:.2f}x, shadow "
-                     f"{speeds[('instanced', sh)] / speeds[('flattened', sh)]:.2f}x.")
-    else:
-        lines.append("")
-        lines.append("Flattened scene skipped; shadow rays from the instanced primary hits.")
-    lines.append("")
-    lines.append("| update_transforms | mode | seconds | top SAH | primary MRay/s 1T after |")
-    lines.append("|---|---|---|---|---|")
-    for label, mode, s, sah, mr in updates:
-        lines.append(f"| {label} | {mode} | {s * 1e3:.2f} ms | {sah:.2f} | {mr:.3f} |")
-    text = "\n".join(lines) + "\n"
+    result = {
+        "meta": {"command": "python bench/instances.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+                 "device": str(dev), "machine": platform.machine(), "warp": wp.__version__,
+                 "commit": git_commit(), "date": time.strftime("%Y-%m-%d %H:%M")},
+        "instances": args.instances, "counts": [int(c) for c in counts], "meshes": [m.name for m in meshes],
+        "kind": args.kind, "triangles": int(tris), "width": args.width, "height": args.height,
+        "repeats": args.repeats, "shadow_name": sh,
+        "instanced": {"top_build": top_build, "bottom_build": bottom_build, "memory_top": int(mem_top),
+                      "memory_bottoms": int(mem_bottoms), "primary": speeds[("instanced", "primary")],
+                      "shadow": speeds[("instanced", sh)]},
+        "flattened": None if flat_accel is None else {
+            "triangles": int(flat.num_triangles), "flatten_seconds": flatten_s,
+            "build": flat_accel.stats["build_seconds"], "memory": int(flat_accel.stats["memory_bytes"]),
+            "primary": speeds[("flattened", "primary")], "shadow": speeds[("flattened", sh)],
+            "differ_primary": agree["primary"], "differ_shadow": agree[sh]},
+        "updates": [{"motion": label, "mode": mode, "seconds": s_, "top_sah": sah, "primary": mr}
+                    for label, mode, s_, sah, mr in updates],
+    }
+    text = markdown(result)
     out = args.out
-    if os.path.isdir(out) or out.endswith(os.sep):
-        out = os.path.join(out, "instances.md")
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    with open(out, "w") as f:
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, "instances.json"), "w") as f:
+        json.dump(result, f, indent=1)
+    with open(os.path.join(out, "instances.md"), "w") as f:
         f.write(text)
     print(text)
-    log(f"wrote {out}")
+    log(f"wrote {out}/instances.json and instances.md")
+
+
+def markdown(r):
+    """The instance tables from the JSON alone."""
+    m, ins, fl, sh = r["meta"], r["instanced"], r["flattened"], r["shadow_name"]
+    L = ["```", m["command"], "```", "",
+         f"Device `{m['device']}` ({m['machine']}), Warp {m['warp']}, commit {m['commit']}, {m['date']}; "
+         f"{r['instances']} instances ({r['counts'][0]} x {r['meshes'][0]}, {r['counts'][1]} x {r['meshes'][1]}; "
+         f"{r['triangles']:,} triangles instanced) of `{r['kind']}` bottoms; {r['width']}x{r['height']} primary "
+         f"rays; one thread, median of {r['repeats']} runs; the same rays for both rows.", "",
+         "| scene | build s | memory MiB | primary MRay/s 1T | shadow MRay/s 1T | hit/miss differ p/s |",
+         "|---|---|---|---|---|---|",
+         f"| instanced (top {ins['top_build'] * 1e3:.2f} ms + bottoms {ins['bottom_build']:.3f} s) "
+         f"| {ins['top_build'] + ins['bottom_build']:.3f} | {fmt_mib(ins['memory_top'] + ins['memory_bottoms'])} "
+         f"(top {fmt_mib(ins['memory_top'])}) | {ins['primary']:.3f} | {ins['shadow']:.3f} | - |"]
+    if fl is not None:
+        L += [f"| flattened bvh ({fl['triangles']:,} tris; + {fl['flatten_seconds']:.2f} s flattening) | "
+              f"{fl['build']:.3f} | {fmt_mib(fl['memory'])} | {fl['primary']:.3f} | {fl['shadow']:.3f} "
+              f"| {fl['differ_primary']}/{fl['differ_shadow']} |", "",
+              f"Instanced / flattened: memory {(ins['memory_top'] + ins['memory_bottoms']) / fl['memory']:.4f}x, "
+              f"build {(ins['top_build'] + ins['bottom_build']) / fl['build']:.3f}x, primary speed "
+              f"{ins['primary'] / fl['primary']:.2f}x, shadow {ins['shadow'] / fl['shadow']:.2f}x."]
+    else:
+        L += ["", "Flattened scene skipped; shadow rays from the instanced primary hits."]
+    L += ["", "| update_transforms | mode | seconds | top SAH | primary MRay/s 1T after |", "|---|---|---|---|---|"]
+    for u in r["updates"]:
+        L.append(f"| {u['motion']} | {u['mode']} | {u['seconds'] * 1e3:.2f} ms | {u['top_sah']:.2f} | "
+                 f"{u['primary']:.3f} |")
+    return "\n".join(L) + "\n"
 
 
 if __name__ == "__main__":

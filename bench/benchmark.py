@@ -66,6 +66,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import warp_accel as wa  # noqa: E402
 from warp_accel import rays as R  # noqa: E402
 from warp_accel.picture import heat, shade, write_png  # noqa: E402
+from machine import cpu_model  # noqa: E402
 from warp_accel.classify import (CLASSIFY_MIN_HIT_FRACTION, INTERIOR_FRONT_FRACTION, _unit_dirs,  # noqa: E402,F401
                                  classify, enclosure, shared_scene_classes)
 from warp_accel.parallel import default_threads  # noqa: E402
@@ -255,17 +256,6 @@ ORBIT_FRAMING = 1.1
 # scope of the targets of issue 10
 TARGET_MIN_TRIS = 10_000
 BUILD_TARGET_MIN_TRIS = 300_000
-
-
-def cpu_model():
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.lower().startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def git_dirty():

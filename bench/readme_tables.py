@@ -22,7 +22,7 @@ README = os.path.join(ROOT, "README.md")
 SECTIONS = {
     "benchmark": ("docs/benchmark-results.json", "benchmark", lambda m, d: m.markdown(d, summary_only=True)),
     "dynamic": ("docs/dynamic.json", "dynamic", lambda m, d: m.markdown(d)),
-    "scale": ("docs/scale/scale.json", "scale", lambda m, d: m.markdown(d)),
+    "scale": ("docs/scale/scale.json", "scale", lambda m, d: m.markdown(d, "scale.png", "docs/scale/scale.png")),
     "queries": ("docs/queries.json", "queries", lambda m, d: m.markdown(d)),
     "distributed": ("docs/distributed.json", "distributed", lambda m, d: m.markdown(d)),
     "instances": ("docs/instances.json", "instances", lambda m, d: m.markdown(d)),

@@ -24,7 +24,7 @@ SECTIONS = {
     "dynamic": ("docs/dynamic.json", "dynamic", lambda m, d: m.markdown(d)),
     "scale": ("docs/scale/scale.json", "scale", lambda m, d: m.markdown(d, "scale.png", "docs/scale/scale.png")),
     "queries": ("docs/queries.json", "queries", lambda m, d: m.markdown(d)),
-    "distributed": ("docs/distributed.json", "distributed", lambda m, d: m.markdown(d)),
+    "distributed": ("docs/distributed.json", "dask_views", lambda m, d: m.markdown(d)),
     "instances": ("docs/instances.json", "instances", lambda m, d: m.markdown(d)),
 }
 BLOCK = re.compile(r"(<!-- generated:(\w+) -->\n)(.*?)(<!-- /generated:\2 -->)", re.S)

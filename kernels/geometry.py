@@ -453,35 +453,6 @@ def grid_box(origin: wp.vec3, cell_size: wp.vec3, lo: wp.vec3i, hi: wp.vec3i):
 
 
 @wp.func
-def grid_coord(origin: float, cell_size: float, inv_cell_size: float, n: int, p: float) -> int:
-    """Cell index on one axis containing coordinate p, clamped to [0, n-1] and made consistent with
-    grid_plane (the floor of the reciprocal product can be one off next to a plane)."""
-    f = (p - origin) * inv_cell_size
-    i = int(0)
-    if f >= float(n):  # also keeps huge values away from the int cast
-        i = n - 1
-    elif f > 0.0:
-        i = int(f)
-    if i > 0 and p < grid_plane(origin, cell_size, i):
-        i = i - 1
-    if i < n - 1 and p >= grid_plane(origin, cell_size, i + 1):
-        i = i + 1
-    return i
-
-
-@wp.func
-def dda_axis(origin: float, cell_size: float, i: int, o: float, inv: float):
-    """3D-DDA set-up on one axis from cell i: (step, index of the plane the ray leaves the cell
-    through, t of that plane). The side comes from the sign of the reciprocal, so -0.0 steps up."""
-    step = int(1)
-    exit_plane = i + 1
-    if inv < 0.0:
-        step = -1
-        exit_plane = i
-    return step, exit_plane, (grid_plane(origin, cell_size, exit_plane) - o) * inv
-
-
-@wp.func
 def triangle_vertex(verts: wp.array(dtype=wp.vec3), prim: int, k: int) -> wp.vec3:
     """Vertex k of triangle prim in the scene's flat per-triangle layout (3 vec3 per triangle)."""
     return verts[prim * 3 + k]

@@ -7,8 +7,8 @@ Voxel-map words are int32 = (target << 2) | span (span 0: leaf, target = cell; s
 of 8^k consecutive words at target).
 
 Traversal: conservative like the uniform grid's (every voxel that the ray widened by its rounding
-error touches is covered), hopping from expanded box to expanded box where that is unambiguous;
-see irregular_grid_query."""
+error touches is covered: grid.FatWalk over voxels), hopping from expanded box to expanded box where
+that is unambiguous; see irregular_grid_query."""
 
 import warp as wp
 
@@ -17,11 +17,9 @@ wp.set_module_options({"enable_backward": False})
 
 from .geometry import (INF, Hit, Ray, Triangles, direction_scale, empty_hit, grid_box, grid_plane, intersect_triangle,
                        make_ray, ray_box, ray_valid, triangle_box_overlap)
-from .uniform_grid import all_triangles, fat_radius, fat_range
-
-# relative widening of triangle bbox index ranges (in units of the target cell width): the exact
-# SAT filter runs afterwards, so extra candidates only cost a test while a missing one is a hole
-RANGE_SLACK = wp.constant(1.0e-4)
+from .grid import (FatAxis, all_triangles, cleary_resolution, fat_block_next, fat_drop_rears, fat_enter, fat_front_time,
+                   fat_hold, fat_next_event, fat_radius, fat_rear_time, fat_unpend, fat_walk_start, sweep_too_wide,
+                   tri_bounds, tri_cells)
 
 
 @wp.struct
@@ -96,14 +94,6 @@ def lookup(voxel_map: wp.array(dtype=int), info: GridInfo, v: wp.vec3i) -> int:
 
 
 @wp.func
-def tri_bounds(verts: wp.array(dtype=wp.vec3), p: int):
-    a = verts[3 * p]
-    b = verts[3 * p + 1]
-    c = verts[3 * p + 2]
-    return wp.min(wp.min(a, b), c), wp.max(wp.max(a, b), c)
-
-
-@wp.func
 def tri_overlaps_cell(verts: wp.array(dtype=wp.vec3), info: GridInfo, p: int, lo: wp.vec3i, hi: wp.vec3i) -> bool:
     bl, bh = cell_box(info, lo, hi)
     return triangle_box_overlap(verts[3 * p], verts[3 * p + 1], verts[3 * p + 2], bl, bh)
@@ -134,40 +124,14 @@ def index_range(x: float, lo_bound: int, hi_bound: int) -> int:
 
 
 # ---------------------------------------------------------------------------------------------
-# pass 1: triangle bounds and scene box
-
-
-@wp.kernel
-def k_scene_bounds(verts: wp.array(dtype=wp.vec3), out_lo: wp.array(dtype=float), out_hi: wp.array(dtype=float)):
-    p = wp.tid()
-    lo, hi = tri_bounds(verts, p)
-    for k in range(3):
-        wp.atomic_min(out_lo, k, lo[k])
-        wp.atomic_max(out_hi, k, hi[k])
-
-
-# ---------------------------------------------------------------------------------------------
 # pass 2: top-level references
-
-
-@wp.func
-def top_range(verts: wp.array(dtype=wp.vec3), p: int, bmin: wp.vec3, top_scale: wp.vec3, dims: wp.vec3i):
-    lo, hi = tri_bounds(verts, p)
-    a = wp.cw_mul(lo - bmin, top_scale)
-    b = wp.cw_mul(hi - bmin, top_scale)
-    rl = wp.vec3i(0, 0, 0)
-    rh = wp.vec3i(0, 0, 0)
-    for k in range(3):
-        rl[k] = index_range(a[k] - RANGE_SLACK, 0, dims[k] - 1)
-        rh[k] = index_range(b[k] + RANGE_SLACK, 0, dims[k] - 1)
-    return rl, rh
 
 
 @wp.kernel
 def k_top_count(verts: wp.array(dtype=wp.vec3), bmin: wp.vec3, top_scale: wp.vec3, dims: wp.vec3i,
                 counts: wp.array(dtype=int)):
     p = wp.tid()
-    rl, rh = top_range(verts, p, bmin, top_scale, dims)
+    rl, rh = tri_cells(verts, p, bmin, top_scale, dims)
     counts[p] = (rh[0] - rl[0] + 1) * (rh[1] - rl[1] + 1) * (rh[2] - rl[2] + 1)
 
 
@@ -177,7 +141,7 @@ def k_top_emit(verts: wp.array(dtype=wp.vec3), bmin: wp.vec3, top_scale: wp.vec3
                cell_count: wp.array(dtype=int)):
     # one thread per triangle: on the CPU a launch is one thread, so balancing buys nothing
     p = wp.tid()
-    rl, rh = top_range(verts, p, bmin, top_scale, dims)
+    rl, rh = tri_cells(verts, p, bmin, top_scale, dims)
     o = offsets[p]
     for z in range(rl[2], rh[2] + 1):
         for y in range(rl[1], rh[1] + 1):
@@ -189,36 +153,6 @@ def k_top_emit(verts: wp.array(dtype=wp.vec3), bmin: wp.vec3, top_scale: wp.vec3
                 o += 1
 
 
-@wp.func
-def grid_resolution(ext: wp.vec3, density: float, n: int) -> wp.vec3:
-    """Cleary's formula, dims = ext * cbrt(density*n/vol), with thin axes pinned to 1 and the count
-    spread over the others (a flat or linear cell would otherwise get an absurd resolution)."""
-    active = wp.vec3i(1, 1, 1)
-    res = wp.vec3(1.0, 1.0, 1.0)
-    for it in range(3):
-        prod = float(1.0)
-        k = int(0)
-        for a in range(3):
-            if active[a] != 0:
-                prod = prod * ext[a]
-                k += 1
-        if k == 0:
-            break
-        r = wp.pow(density * float(n) / prod, 1.0 / float(k))
-        again = False
-        for a in range(3):
-            if active[a] != 0:
-                if ext[a] * r < 1.0:
-                    active[a] = 0
-                    res[a] = 1.0
-                    again = True
-                else:
-                    res[a] = ext[a] * r
-        if not again:
-            break
-    return res
-
-
 @wp.kernel
 def k_top_depth(cell_ext: wp.vec3, second_density: float, max_shift: int, cell_count: wp.array(dtype=int),
                 depth: wp.array(dtype=int), max_depth: wp.array(dtype=int)):
@@ -226,15 +160,9 @@ def k_top_depth(cell_ext: wp.vec3, second_density: float, max_shift: int, cell_c
     n = cell_count[c]
     d = int(0)
     if n > 0:
-        res = grid_resolution(cell_ext, second_density, n)
-        m = int(1)
-        for k in range(3):
-            s = wp.floor(res[k])
-            if s > float(m):
-                if s > 1.0e9:
-                    m = 1000000000
-                else:
-                    m = int(s)
+        # the octree depth that gives the cell about the resolution Cleary's formula asks for
+        res = cleary_resolution(cell_ext, second_density * float(n), 1 << 30)
+        m = wp.max(wp.max(res[0], res[1]), res[2])
         while (1 << d) < m and d < max_shift:
             d += 1
     depth[c] = d
@@ -1009,9 +937,54 @@ def k_lookup_voxels(info: GridInfo, voxel_map: wp.array(dtype=int), voxels: wp.a
 # traversal
 
 
+@wp.func(inline=True)
+def cube_cells(u: float, rg: float, n: int):
+    """Voxels [lo, hi] on one axis of the cube around voxel coordinate u (half-size rg voxels)."""
+    # clamped >= 0 first: truncation is floor
+    return int(wp.clamp(u - rg, 0.0, float(n - 1))), int(wp.clamp(u + rg, 0.0, float(n - 1)))
+
+
+@wp.func(inline=True)
+def box_exit(a: FatAxis, clo: int, chi: int):
+    """(plane, voxel inside it, time the cube reaches it) of the face of box [clo, chi) that the cube
+    leaves through on this axis."""
+    if a.s < 0:
+        return clo, clo, (grid_plane(a.org, a.size, clo) - a.oe) * a.inv
+    return chi, chi - 1, (grid_plane(a.org, a.size, chi) - a.oe) * a.inv
+
+
+@wp.func(inline=True)
+def supercover_axis(a: FatAxis, lo: int, hi: int, v: int, clo: int, chi: int, inner: int, crossing: bool) -> FatAxis:
+    """The supercover state of one axis just before the cube reaches a face of box [clo, chi) at tb:
+    [lo, hi] the cube's voxels there, v the voxel visited last, inner the box's voxel inside the exit
+    face; crossing: this is the axis of the face. Fronts stay in the box and not behind v; rears not
+    behind the box (the voxels up to there are covered)."""
+    r = a
+    f = hi
+    b = lo
+    near = clo
+    if a.s < 0:
+        f = lo
+        b = hi
+        near = chi - 1
+    if crossing:
+        f = inner
+    if a.s > 0:
+        f = wp.min(wp.max(f, v), inner)
+        b = wp.min(wp.max(b, near), f)
+    else:
+        f = wp.max(wp.min(f, v), inner)
+        b = wp.max(wp.min(b, near), f)
+    r.f = f
+    r.b = b
+    r.te = fat_front_time(r)
+    r.tl = fat_rear_time(r)
+    return r
+
+
 @wp.func
 def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
-    """Conservative traversal (see uniform_grid.FAT_REL): every voxel of the virtual grid that the
+    """Conservative traversal (grid.FatWalk over voxels): every voxel of the virtual grid that the
     ray widened to a cube of half-size rho touches is covered, in the order the cube reaches it:
     visited (its owning cell tested) or passed inside the expanded box of a tested cell (every
     triangle overlapping that box is in the cell). Two modes:
@@ -1019,8 +992,8 @@ def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float
       the one the cube enters when its leading face reaches the nearest box face, provided that it
       straddles no voxel plane of the other axes there and reaches no other face before it has left
       the box behind (otherwise the supercover mode takes over at that point);
-    - supercover: a 3D-DDA over voxels with per-axis front and rear voxels (see uniform_grid), back
-      to hops once the cube lies in one voxel again.
+    - supercover: the walk's 3D-DDA over voxels with per-axis front and rear voxels, back to hops
+      once the cube lies in one voxel again.
     A hit only shortens the search (entry times are lower bounds); all planes are integer voxel
     planes (cell_plane). Sides come from the sign of inv_d, so -0.0 acts like +0.0."""
     best = empty_hit()
@@ -1028,7 +1001,6 @@ def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float
         return best
     info = grid.info
     bmin = info.bmin
-    hv = info.h
     gv = info.g
     vrx = info.vres[0]
     vry = info.vres[1]
@@ -1038,55 +1010,19 @@ def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float
     span = ray_box(ray, bmin - fat, info.bmax + fat, tmin, tmax)
     if not (span[0] <= span[1]):
         return best
-    vx = ray.inv_d[0]
-    vy = ray.inv_d[1]
-    vz = ray.inv_d[2]
-    # a cube many voxels wide (a small object seen from very far: rho is a fair part of the scene)
-    # would make the walk visit (1 + 2 rho / h)^2 voxels per step, more than there are cells: then
+    # a cube many voxels wide (a small object seen from very far: rho is a fair part of the scene):
     # every triangle is tested once instead
-    w = 1.0 + 2.0 * rho * wp.max(wp.max(gv[0], gv[1]), gv[2])
-    if w >= 2.0 and w * w * float(vrx + vry + vrz) > float(grid.num_cells):
+    if sweep_too_wide(rho, gv, info.vres, float(grid.num_cells)):
         return all_triangles(grid.tris, ray, tmin, tmax, any_hit)
-    p = ray.o + span[0] * ray.d
-    sx, ex, lastx, fx, bx = fat_range(bmin[0], gv[0], vrx, p[0], vx, rho)
-    oex = ray.o[0] + float(sx) * rho  # the cube's leading face enters the next voxel at (plane - oe) * inv
-    olx = ray.o[0] - float(sx) * rho  # its trailing face leaves the voxel before the plane at (plane - ol) * inv
-    dlx = 2.0 * rho * wp.abs(vx)
-    tex = float(INF)
-    tlx = float(INF)
-    sy, ey, lasty, fy, by = fat_range(bmin[1], gv[1], vry, p[1], vy, rho)
-    oey = ray.o[1] + float(sy) * rho  # the cube's leading face enters the next voxel at (plane - oe) * inv
-    oly = ray.o[1] - float(sy) * rho  # its trailing face leaves the voxel before the plane at (plane - ol) * inv
-    dly = 2.0 * rho * wp.abs(vy)
-    tey = float(INF)
-    tly = float(INF)
-    sz, ez, lastz, fz, bz = fat_range(bmin[2], gv[2], vrz, p[2], vz, rho)
-    oez = ray.o[2] + float(sz) * rho  # the cube's leading face enters the next voxel at (plane - oe) * inv
-    olz = ray.o[2] - float(sz) * rho  # its trailing face leaves the voxel before the plane at (plane - ol) * inv
-    dlz = 2.0 * rho * wp.abs(vz)
-    tez = float(INF)
-    tlz = float(INF)
-    x0 = wp.min(fx, bx)
-    x1 = wp.max(fx, bx)
-    y0 = wp.min(fy, by)
-    y1 = wp.max(fy, by)
-    z0 = wp.min(fz, bz)
-    z1 = wp.max(fz, bz)
-    x = x0
-    y = y0
-    z = z0
-    multi = x0 != x1 or y0 != y1 or z0 != z1
-    if multi:
-        # the start cube straddles voxel planes: the supercover state
-        tex = (grid_plane(bmin[0], hv[0], fx + ex) - wp.where(fx == lastx, olx, oex)) * vx
-        if bx != fx:
-            tlx = (grid_plane(bmin[0], hv[0], bx + ex) - olx) * vx
-        tey = (grid_plane(bmin[1], hv[1], fy + ey) - wp.where(fy == lasty, oly, oey)) * vy
-        if by != fy:
-            tly = (grid_plane(bmin[1], hv[1], by + ey) - oly) * vy
-        tez = (grid_plane(bmin[2], hv[2], fz + ez) - wp.where(fz == lastz, olz, oez)) * vz
-        if bz != fz:
-            tlz = (grid_plane(bmin[2], hv[2], bz + ez) - olz) * vz
+    # voxels are looked up by coordinates: no linear index (stride 0); the loop has its own bound
+    w = fat_walk_start(bmin, info.h, gv, info.vres, ray, rho, span[0], wp.vec3i(0, 0, 0), 0)
+    w.tpend = INF  # supercover mode: INF, or the fast state (see grid.FatWalk)
+    sx = w.x.s
+    sy = w.y.s
+    sz = w.z.s
+    dlx = w.x.dl
+    dly = w.y.dl
+    dlz = w.z.dl
     # the ray in voxel coordinates (u = og + t * dg) and the cube half-size in voxel units, per axis
     ogx = (ray.o[0] - bmin[0]) * gv[0]
     dgx = ray.d[0] * gv[0]
@@ -1111,15 +1047,14 @@ def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float
     clo = wp.vec3i(0, 0, 0)
     chi = wp.vec3i(0, 0, 0)
     # hop mode: the cube lies in box [clo, chi) from t0 on (before t0 it also touched the voxel behind
-    # the last crossed face, on axis kh); vis is the voxel to visit next
-    hop = not multi
+    # the last crossed face, on axis kh); vis is the voxel to visit next. The start cube straddles
+    # voxel planes (a block of several voxels): the supercover state first
+    hop = not w.multi
     hopped = hop  # a hop has happened (or starts at once)
     t0 = float(-INF)
     kh = int(0)
-    vis = wp.vec3i(x0, y0, z0)
+    vis = w.cur
     need_visit = bool(True)
-    tpend = float(INF)  # supercover mode: INF, or the fast state (see uniform_grid)
-    kpend = int(0)
     done = bool(False)
     steps = int(0)
     while steps < grid.max_steps:
@@ -1148,54 +1083,29 @@ def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float
                             break
                 if done:
                     break
-            if multi:
-                # the rest of the block (odometer, x fastest)
-                if x < x1:
-                    x += 1
-                    vis = wp.vec3i(x, y, z)
+            if w.multi:
+                more, cur, c = fat_block_next(w)
+                if more:
+                    w.cur = cur
+                    vis = cur
                     need_visit = True
                     continue
-                if y < y1 or z < z1:
-                    x = x0
-                    if y < y1:
-                        y += 1
-                    else:
-                        y = y0
-                        z += 1
-                    vis = wp.vec3i(x, y, z)
-                    need_visit = True
-                    continue
-                multi = False
+                w.multi = False
         steps += 1
         if hop:
             hopped = True
             # when the cube reaches each face of the box (at the end of the grid: leaves the grid)
+            kx, inx, tbx = box_exit(w.x, clo[0], chi[0])
+            ky, iny, tby = box_exit(w.y, clo[1], chi[1])
+            kz, inz, tbz = box_exit(w.z, clo[2], chi[2])
             tb = float(INF)
             kb = int(0)
-            kx = chi[0]
-            inx = chi[0] - 1
-            if sx < 0:
-                kx = clo[0]
-                inx = clo[0]
-            tbx = (grid_plane(bmin[0], hv[0], kx) - oex) * vx
             if tbx < tb:
                 tb = tbx
                 kb = 0
-            ky = chi[1]
-            iny = chi[1] - 1
-            if sy < 0:
-                ky = clo[1]
-                iny = clo[1]
-            tby = (grid_plane(bmin[1], hv[1], ky) - oey) * vy
             if tby < tb:
                 tb = tby
                 kb = 1
-            kz = chi[2]
-            inz = chi[2] - 1
-            if sz < 0:
-                kz = clo[2]
-                inz = clo[2]
-            tbz = (grid_plane(bmin[2], hv[2], kz) - oez) * vz
             if tbz < tb:
                 tb = tbz
                 kb = 2
@@ -1206,13 +1116,9 @@ def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float
                 clean = bool(False)
                 nv = vis
                 if kb == 0:
-                    uy = ogy + tb * dgy
-                    ly = int(wp.clamp(uy - rgy, 0.0, float(vry - 1)))  # clamped >= 0: truncation is floor
-                    hy = int(wp.clamp(uy + rgy, 0.0, float(vry - 1)))
-                    uz = ogz + tb * dgz
-                    lz = int(wp.clamp(uz - rgz, 0.0, float(vrz - 1)))  # clamped >= 0: truncation is floor
-                    hz = int(wp.clamp(uz + rgz, 0.0, float(vrz - 1)))
-                    if inx == lastx:
+                    ly, hy = cube_cells(ogy + tb * dgy, rgy, vry)
+                    lz, hz = cube_cells(ogz + tb * dgz, rgz, vrz)
+                    if inx == w.x.last:
                         # the box reaches the end of the grid: nothing beyond; done unless another
                         # face comes before the cube has left the grid (then the supercover state)
                         if tby > tb + dlx and tbz > tb + dlx:
@@ -1222,15 +1128,9 @@ def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float
                     nv = wp.vec3i(inx + sx, ly, lz)
                     t0 = tb + dlx
                 elif kb == 1:
-                    ux = ogx + tb * dgx
-                    lx = int(wp.clamp(ux - rgx, 0.0, float(vrx - 1)))  # clamped >= 0: truncation is floor
-                    hx = int(wp.clamp(ux + rgx, 0.0, float(vrx - 1)))
-                    uz = ogz + tb * dgz
-                    lz = int(wp.clamp(uz - rgz, 0.0, float(vrz - 1)))  # clamped >= 0: truncation is floor
-                    hz = int(wp.clamp(uz + rgz, 0.0, float(vrz - 1)))
-                    if iny == lasty:
-                        # the box reaches the end of the grid: nothing beyond; done unless another
-                        # face comes before the cube has left the grid (then the supercover state)
+                    lx, hx = cube_cells(ogx + tb * dgx, rgx, vrx)
+                    lz, hz = cube_cells(ogz + tb * dgz, rgz, vrz)
+                    if iny == w.y.last:
                         if tbx > tb + dly and tbz > tb + dly:
                             break
                     else:
@@ -1238,15 +1138,9 @@ def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float
                     nv = wp.vec3i(lx, iny + sy, lz)
                     t0 = tb + dly
                 else:
-                    ux = ogx + tb * dgx
-                    lx = int(wp.clamp(ux - rgx, 0.0, float(vrx - 1)))  # clamped >= 0: truncation is floor
-                    hx = int(wp.clamp(ux + rgx, 0.0, float(vrx - 1)))
-                    uy = ogy + tb * dgy
-                    ly = int(wp.clamp(uy - rgy, 0.0, float(vry - 1)))  # clamped >= 0: truncation is floor
-                    hy = int(wp.clamp(uy + rgy, 0.0, float(vry - 1)))
-                    if inz == lastz:
-                        # the box reaches the end of the grid: nothing beyond; done unless another
-                        # face comes before the cube has left the grid (then the supercover state)
+                    lx, hx = cube_cells(ogx + tb * dgx, rgx, vrx)
+                    ly, hy = cube_cells(ogy + tb * dgy, rgy, vry)
+                    if inz == w.z.last:
                         if tbx > tb + dlz and tby > tb + dlz:
                             break
                     else:
@@ -1262,227 +1156,60 @@ def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float
                 # several voxels or faces at once: the supercover state just before tb (fronts in
                 # the box; the voxels up to there are covered)
                 p2 = ray.o + tb * ray.d
-                lox = index_range((p2[0] - bmin[0]) * gv[0] - rgx, 0, vrx - 1)
-                hix = index_range((p2[0] - bmin[0]) * gv[0] + rgx, 0, vrx - 1)
-                loy = index_range((p2[1] - bmin[1]) * gv[1] - rgy, 0, vry - 1)
-                hiy = index_range((p2[1] - bmin[1]) * gv[1] + rgy, 0, vry - 1)
-                loz = index_range((p2[2] - bmin[2]) * gv[2] - rgz, 0, vrz - 1)
-                hiz = index_range((p2[2] - bmin[2]) * gv[2] + rgz, 0, vrz - 1)
-                #
-                fx = hix
-                bx = lox
-                nearx = clo[0]
-                if sx < 0:
-                    fx = lox
-                    bx = hix
-                    nearx = chi[0] - 1
-                if kb == 0:
-                    fx = inx
-                if sx > 0:
-                    fx = wp.min(wp.max(fx, vis[0]), inx)
-                    bx = wp.min(wp.max(bx, nearx), fx)
-                else:
-                    fx = wp.max(wp.min(fx, vis[0]), inx)
-                    bx = wp.max(wp.min(bx, nearx), fx)
-                tex = (grid_plane(bmin[0], hv[0], fx + ex) - wp.where(fx == lastx, olx, oex)) * vx
-                tlx = INF
-                if bx != fx:
-                    tlx = (grid_plane(bmin[0], hv[0], bx + ex) - olx) * vx
-                fy = hiy
-                by = loy
-                neary = clo[1]
-                if sy < 0:
-                    fy = loy
-                    by = hiy
-                    neary = chi[1] - 1
-                if kb == 1:
-                    fy = iny
-                if sy > 0:
-                    fy = wp.min(wp.max(fy, vis[1]), iny)
-                    by = wp.min(wp.max(by, neary), fy)
-                else:
-                    fy = wp.max(wp.min(fy, vis[1]), iny)
-                    by = wp.max(wp.min(by, neary), fy)
-                tey = (grid_plane(bmin[1], hv[1], fy + ey) - wp.where(fy == lasty, oly, oey)) * vy
-                tly = INF
-                if by != fy:
-                    tly = (grid_plane(bmin[1], hv[1], by + ey) - oly) * vy
-                fz = hiz
-                bz = loz
-                nearz = clo[2]
-                if sz < 0:
-                    fz = loz
-                    bz = hiz
-                    nearz = chi[2] - 1
-                if kb == 2:
-                    fz = inz
-                if sz > 0:
-                    fz = wp.min(wp.max(fz, vis[2]), inz)
-                    bz = wp.min(wp.max(bz, nearz), fz)
-                else:
-                    fz = wp.max(wp.min(fz, vis[2]), inz)
-                    bz = wp.max(wp.min(bz, nearz), fz)
-                tez = (grid_plane(bmin[2], hv[2], fz + ez) - wp.where(fz == lastz, olz, oez)) * vz
-                tlz = INF
-                if bz != fz:
-                    tlz = (grid_plane(bmin[2], hv[2], bz + ez) - olz) * vz
+                px = (p2[0] - bmin[0]) * gv[0]
+                py = (p2[1] - bmin[1]) * gv[1]
+                pz = (p2[2] - bmin[2]) * gv[2]
+                w.x = supercover_axis(w.x, index_range(px - rgx, 0, vrx - 1), index_range(px + rgx, 0, vrx - 1),
+                                      vis[0], clo[0], chi[0], inx, kb == 0)
+                w.y = supercover_axis(w.y, index_range(py - rgy, 0, vry - 1), index_range(py + rgy, 0, vry - 1),
+                                      vis[1], clo[1], chi[1], iny, kb == 1)
+                w.z = supercover_axis(w.z, index_range(pz - rgz, 0, vrz - 1), index_range(pz + rgz, 0, vrz - 1),
+                                      vis[2], clo[2], chi[2], inz, kb == 2)
             else:
                 # the next face comes before the cube has left the voxel behind the last one: the
                 # supercover state at the voxel just visited, that voxel behind pending until t0
-                fx = vis[0]
-                bx = vis[0]
-                tlx = INF
-                fy = vis[1]
-                by = vis[1]
-                tly = INF
-                fz = vis[2]
-                bz = vis[2]
-                tlz = INF
-                if kh == 0 and t0 > -INF:
-                    bx = fx - sx
-                    tlx = t0
-                elif kh == 1 and t0 > -INF:
-                    by = fy - sy
-                    tly = t0
-                elif kh == 2 and t0 > -INF:
-                    bz = fz - sz
-                    tlz = t0
-                tex = (grid_plane(bmin[0], hv[0], fx + ex) - wp.where(fx == lastx, olx, oex)) * vx
-                tey = (grid_plane(bmin[1], hv[1], fy + ey) - wp.where(fy == lasty, oly, oey)) * vy
-                tez = (grid_plane(bmin[2], hv[2], fz + ez) - wp.where(fz == lastz, olz, oez)) * vz
+                w.x = fat_hold(w.x, vis[0], wp.where(kh == 0, t0, -INF))
+                w.y = fat_hold(w.y, vis[1], wp.where(kh == 1, t0, -INF))
+                w.z = fat_hold(w.z, vis[2], wp.where(kh == 2, t0, -INF))
+                w.x.te = fat_front_time(w.x)
+                w.y.te = fat_front_time(w.y)
+                w.z.te = fat_front_time(w.z)
             hop = False
-            tpend = INF
-            multi = False
+            w.tpend = INF
+            w.multi = False
             continue
         # supercover mode: next event, the cube entering a new voxel on the earliest axis
-        te = float(0.0)
-        if tex <= tey and tex <= tez:
-            te = tex
-        elif tey <= tez:
-            te = tey
-        else:
-            te = tez
+        k, te = fat_next_event(w)
         if best_t <= te:
             break
-        if tpend < te:
+        if w.tpend < te:
             # the cube lies in the single voxel f, visited last: back to hops from tpend on
             hop = True
-            t0 = tpend
-            kh = kpend
-            vis = wp.vec3i(fx, fy, fz)
+            t0 = w.tpend
+            kh = w.kpend
+            vis = wp.vec3i(w.x.f, w.y.f, w.z.f)
             continue
-        if tpend < INF:
-            # the voxel left behind by the last step is still touched: the full state
-            bx = fx
-            by = fy
-            bz = fz
-            tlx = INF
-            tly = INF
-            tlz = INF
-            if kpend == 0:
-                bx = fx - sx
-                tlx = tpend
-            elif kpend == 1:
-                by = fy - sy
-                tly = tpend
-            else:
-                bz = fz - sz
-                tlz = tpend
-            tpend = INF
-        # general path: rear cells the cube has left (strictly) before te
-        while bx != fx and tlx < te:
-            bx += sx
-            tlx = INF
-            if bx != fx:
-                tlx = (grid_plane(bmin[0], hv[0], bx + ex) - olx) * vx
-        while by != fy and tly < te:
-            by += sy
-            tly = INF
-            if by != fy:
-                tly = (grid_plane(bmin[1], hv[1], by + ey) - oly) * vy
-        while bz != fz and tlz < te:
-            bz += sz
-            tlz = INF
-            if bz != fz:
-                tlz = (grid_plane(bmin[2], hv[2], bz + ez) - olz) * vz
-        if bx == fx and by == fy and bz == fz and not hopped:
+        # (w is rebound only after the last break/continue: Warp would select whole structs there)
+        wd = fat_drop_rears(fat_unpend(w), te)
+        if wd.x.b == wd.x.f and wd.y.b == wd.y.f and wd.z.b == wd.z.f and not hopped:
             # the start cube straddled voxel planes and now lies in one voxel (all voxels it touched
             # are visited): hops from here, from the box of that voxel's cell. (After a hop the
             # fronts may only be covered, not visited: there the fast state below leads back.)
             hop = True
             t0 = -INF
-            vis = wp.vec3i(fx, fy, fz)
+            vis = wp.vec3i(wd.x.f, wd.y.f, wd.z.f)
             need_visit = True
-            multi = False
+            w.multi = False
             continue
-        # the new cells: the new front slab times the current ranges of the other two axes
-        if tex == te:
-            if fx == lastx:
-                break
-            single = bx == fx
-            fx += sx
-            if fx == lastx:
-                tex = (grid_plane(bmin[0], hv[0], fx + ex) - olx) * vx
-            else:
-                tex = (grid_plane(bmin[0], hv[0], fx + ex) - oex) * vx
-            if single:
-                tlx = te + dlx
-            x0 = fx
-            x1 = fx
-            y0 = wp.min(fy, by)
-            y1 = wp.max(fy, by)
-            z0 = wp.min(fz, bz)
-            z1 = wp.max(fz, bz)
-            if single and by == fy and bz == fz:
-                tpend = tlx
-                kpend = 0
-        elif tey == te:
-            if fy == lasty:
-                break
-            single = by == fy
-            fy += sy
-            if fy == lasty:
-                tey = (grid_plane(bmin[1], hv[1], fy + ey) - oly) * vy
-            else:
-                tey = (grid_plane(bmin[1], hv[1], fy + ey) - oey) * vy
-            if single:
-                tly = te + dly
-            x0 = wp.min(fx, bx)
-            x1 = wp.max(fx, bx)
-            y0 = fy
-            y1 = fy
-            z0 = wp.min(fz, bz)
-            z1 = wp.max(fz, bz)
-            if single and bx == fx and bz == fz:
-                tpend = tly
-                kpend = 1
-        else:
-            if fz == lastz:
-                break
-            single = bz == fz
-            fz += sz
-            if fz == lastz:
-                tez = (grid_plane(bmin[2], hv[2], fz + ez) - olz) * vz
-            else:
-                tez = (grid_plane(bmin[2], hv[2], fz + ez) - oez) * vz
-            if single:
-                tlz = te + dlz
-            x0 = wp.min(fx, bx)
-            x1 = wp.max(fx, bx)
-            y0 = wp.min(fy, by)
-            y1 = wp.max(fy, by)
-            z0 = fz
-            z1 = fz
-            if single and bx == fx and by == fy:
-                tpend = tlz
-                kpend = 2
-        x = x0
-        y = y0
-        z = z0
-        multi = x0 != x1 or y0 != y1 or z0 != z1
-        vis = wp.vec3i(x, y, z)
+        we, ok = fat_enter(wd, k, te)
+        if not ok:
+            break
+        w = we
+        vis = we.cur
         need_visit = True
 
+    if steps >= grid.max_steps:
+        best.capped = 1  # the walk's guard (never expected): say so, see geometry.Hit.capped
     best.cost = cost
     best.tests = tests
     if best_p >= 0:

@@ -155,3 +155,46 @@ def test_user_kernel_any_direction_length(kind, plane_scene):
         assert np.array_equal(hit, ref.hit), e
         assert np.array_equal(a.numpy() == 1, ref.hit), e
         np.testing.assert_array_equal(t.numpy()[hit] * s, ref.t[hit])
+
+
+# ---------------------------------------------------------------- sizes past int32 (issue 11)
+def spanning_triangles(n=1000):
+    """n triangles whose bounding boxes are each the whole scene box: every one touches every top cell,
+    so a (triangle, cell) pair count is n x cells."""
+    rng = np.random.default_rng(31)
+    v = np.tile(np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 0.0], [1.0, 0.0, 1.0]]), (n, 1))
+    v[1::3, 2] = rng.uniform(0.0, 0.5, n)  # not all the same triangle
+    return wa.Scene(v.astype(np.float32), np.arange(3 * n).reshape(-1, 3))
+
+
+@pytest.mark.parametrize("kind,params,name", [
+    # 4096^3 cells: the cell count itself passes int32
+    ("uniform_grid", {"density": 1e9}, "density"),
+    # ~5e6 top cells x 1000 triangles = ~5e9 pairs: the int32 scan of the pair counts wraps to ~7e8
+    ("two_level_grid", {"top_density": 5000.0}, "top_density"),
+    ("irregular_grid", {"top_density": 5000.0}, "top_density"),
+])
+def test_sizes_past_int32_raise_before_allocating(kind, params, name):
+    """With the memory budget out of the way, a total past int32 raises a clear error naming the
+    parameter to lower, before anything is sized from it (a wrapped int32 total would size a small
+    array that the next pass writes past). The error is a ValueError and a MemoryError, so it is
+    caught like either kind's budget error."""
+    from warp_accel.grid_common import GridSizeError
+
+    with pytest.raises(GridSizeError, match=f"overflow the int32 indices.*lower {name}") as err:
+        wa.build(spanning_triangles(), kind, max_memory_bytes=2**62, **params)
+    assert isinstance(err.value, ValueError) and isinstance(err.value, MemoryError)
+
+
+def test_checked_scan_totals_in_int64():
+    """grid_common.checked_scan: a total that wraps int32 raises; one that fits comes back exactly
+    (and the scan with it)."""
+    from warp_accel.grid_common import GridSizeError, checked_scan
+
+    big = wp.array(np.array([2**30, 2**30, 2**30, 0], np.int32), dtype=int)
+    out = wp.empty(4, dtype=int)
+    with pytest.raises(GridSizeError, match="lower x"):
+        checked_scan(big, out, 3, 3 * 2**30, "test", "things", "x")
+    ok = wp.array(np.array([2**29, 2**29, 2**29, 0], np.int32), dtype=int)
+    assert checked_scan(ok, out, 3, 3 * 2**30, "test", "things", "x") == 3 * 2**29
+    assert out.numpy().tolist() == [0, 2**29, 2**30, 3 * 2**29]

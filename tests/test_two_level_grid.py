@@ -310,7 +310,8 @@ def test_teapot_vs_warp_mesh():
         ({"leaf_density": True}, TypeError),
         ({"exact_leaf_test": 1}, TypeError),
         ({"max_memory_bytes": 0}, ValueError),
-        ({"max_memory_bytes": 1.5}, TypeError),
+        ({"max_memory_bytes": "1GB"}, TypeError),
+        ({"max_memory_bytes": 1.5}, ValueError),  # a number of bytes, far too few: BudgetError
         ({"cells": 3}, TypeError),
     ],
 )

@@ -318,11 +318,12 @@ def test_memory_budget_checked_after_count():
     g = wa.build(s, "uniform_grid", density=20.0)
     exact = g.stats["memory_bytes"]
     refs = g.stats["references"]
+    build_extra = g.stats["cells"] * 4  # the CSR offsets the ranges are made from
     # enough for cells + N refs (the pre-check), not for the actual references and their sort
-    budget = exact - refs * 4 + s.num_triangles * 20 + 1
+    budget = exact + build_extra - refs * 4 + s.num_triangles * 20 + 1
     with pytest.raises(ValueError, match="max_memory_bytes"):
         wa.build(s, "uniform_grid", density=20.0, max_memory_bytes=budget)
-    wa.build(s, "uniform_grid", density=20.0, max_memory_bytes=exact + refs * 16)
+    wa.build(s, "uniform_grid", density=20.0, max_memory_bytes=exact + build_extra + refs * 16)
 
 
 # ------------------------------------------------------------------ in-kernel use from a user kernel

@@ -85,7 +85,9 @@ def make_trace_kernel(handle_type, closest_fn, any_fn):
 
     # fuse_fp off: FMA contraction would round the two edge functions of a shared edge differently,
     # which breaks the watertight test (no speed difference measured on CPU).
-    @wp.kernel(module="unique", module_options={"fuse_fp": False})
+    # no backward pass: nothing differentiates through a query, and its generated gradient code
+    # cost a third of the trace kernels' compile time (measured)
+    @wp.kernel(module="unique", module_options={"fuse_fp": False, "enable_backward": False})
     def trace_kernel(
         handle: handle_type,
         origins: wp.array(dtype=wp.vec3),

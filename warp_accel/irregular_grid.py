@@ -4,15 +4,17 @@ Pass order: scene box -> top refs (exact filter) -> octree levels -> concatenati
 -> voxel-map flattening -> cell expansion. Every pass is a Warp kernel sequence; the host only reads
 back scalar sizes (scan totals), so builds are deterministic."""
 
-import math
 import time
 
 import numpy as np
 import warp as wp
 
+from .kernels import grid as G
 from .kernels import irregular_grid as K
 
 from .accel import Accel, register
+from .params import Param, check_budget
+from .grid_common import I32_MAX, cell_sizes, check_size, checked_scan, grid_setup
 
 PRESETS = {
     "default": {"top_density": 0.12, "second_density": 2.4},
@@ -25,33 +27,17 @@ MAX_VRES = 1 << 29
 MAX_TARGET = 1 << 29
 
 
-def _scan(src: wp.array, n: int):
-    """Exclusive scan of src[0:n+1] (src[n] must be 0); returns (offsets, total)."""
+KIND = "irregular_grid"
+# what to lower when a total is too large: it grows with both densities
+LOWER = "top_density / second_density"
+
+
+def _scan(src: wp.array, n: int, bound: int, what: str, lower: str = LOWER, limit: int = I32_MAX - 1):
+    """Exclusive scan of src[0:n+1] (src[n] must be 0); returns (offsets, total). ``bound`` is an upper
+    bound of the total (Python int): where it passes int32 the total is summed in int64 and checked
+    first (grid_common.checked_scan), so a wrapped scan never sizes an array."""
     out = wp.empty(n + 1, dtype=int, device=src.device)
-    wp.utils.array_scan(src, out, inclusive=False)
-    return out, int(out[n : n + 1].numpy()[0])
-
-
-def _resolution(e, density, n):
-    """Host twin of kernels.grid_resolution: Cleary's formula with thin axes pinned to 1."""
-    active = [True, True, True]
-    res = np.ones(3)
-    for _ in range(3):
-        idx = [a for a in range(3) if active[a]]
-        if not idx:
-            break
-        r = (density * n / float(np.prod(e[idx]))) ** (1.0 / len(idx))
-        again = False
-        for a in idx:
-            if e[a] * r < 1.0:
-                active[a] = False
-                res[a] = 1.0
-                again = True
-            else:
-                res[a] = e[a] * r
-        if not again:
-            break
-    return res
+    return out, checked_scan(src, out, n, bound, KIND, what, lower, limit)
 
 
 @register("irregular_grid")
@@ -72,21 +58,29 @@ class IrregularGridAccel(Accel):
     any_fn = K.irregular_grid_any_hit
 
     @classmethod
-    def defaults(cls):
+    def schema(cls):
         return {
-            "preset": "default",
-            "top_density": None,  # None: from the preset (0.12)
-            "second_density": None,  # None: from the preset (2.4)
-            "merge_alpha": 0.995,
-            "merge_memo": True,  # skip re-evaluating rejected pairs that did not change (same result, faster)
-            "flatten": True,
-            "flatten_span": 3,  # octree levels per flattened map node (1..3; 1 = compacted octree)
-            "expansion_passes": 3,
-            "expansion_subset_only": True,
-            "expansion_memo": True,  # subset rule: never re-walk a face found blocked (same result, faster)
-            "compress": True,  # 16-byte cells where V < 65536 per axis (§2.8), else 32-byte cells
-            "max_memory_bytes": 8 << 30,
-            "keep_stages": False,  # tests: numpy snapshots of cells/refs/map after every pass
+            "preset": Param("default", "densities: default (top 0.12, second 2.4) or the paper's (0.15, 3.0)",
+                            "str", choices=tuple(sorted(PRESETS))),
+            "top_density": Param(None, "top cells per triangle; None: from the preset", "number", lo=0.0,
+                                 lo_open=True, none=True),
+            "second_density": Param(None, "second-level (octree) density; None: from the preset", "number", lo=0.0,
+                                    lo_open=True, none=True),
+            "merge_alpha": Param(0.995, "merge rounds go on while they merge more than (1 - alpha) of the cells "
+                                 "(<= 1: the loop ends)", "number", hi=1.0),
+            "merge_memo": Param(True, "skip re-evaluating rejected pairs that did not change (same result, "
+                                "faster)", "bool"),
+            "flatten": Param(True, "flatten the octree voxel map", "bool"),
+            "flatten_span": Param(3, "octree levels per flattened map node (1: a compacted octree)", "int", lo=1,
+                                  hi=3),
+            "expansion_passes": Param(3, "cell expansion passes", "int", lo=0, hi=1 << 10),
+            "expansion_subset_only": Param(True, "expand only over cells whose triangles are a subset", "bool"),
+            "expansion_memo": Param(True, "never re-walk a face found blocked (same result, faster)", "bool"),
+            "compress": Param(True, "16-byte cells where the voxel resolution is < 65536 per axis, else 32-byte",
+                              "bool"),
+            "max_memory_bytes": Param(8 << 30, "the largest pass's arrays, checked before allocating", "bytes"),
+            "keep_stages": Param(False, "tests: numpy snapshots of cells / references / map after every pass",
+                                 "bool"),
         }
 
     @classmethod
@@ -130,49 +124,17 @@ class IrregularGridAccel(Accel):
             return lo, hi
         return self.arrays["cell_lo"].numpy()[:, :3], self.arrays["cell_hi"].numpy()[:, :3]
 
-    def _check_params(self):
-        super()._check_params()
-        preset = self.param("preset")
-        if preset not in PRESETS:
-            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
-        for name in ("top_density", "second_density"):
-            x = self.param(name)
-            if x is None:
-                continue
-            if isinstance(x, bool) or not isinstance(x, (int, float)):
-                raise TypeError(f"{name} must be a number, got {type(x).__name__}")
-            if not (math.isfinite(x) and x > 0):
-                raise ValueError(f"{name} must be finite and > 0, got {x}")
-        a = self.param("merge_alpha")
-        if isinstance(a, bool) or not isinstance(a, (int, float)) or not math.isfinite(a):
-            raise TypeError(f"merge_alpha must be a finite number, got {a!r}")
-        if a > 1.0:
-            raise ValueError(f"merge_alpha must be <= 1 (the merge loop would never stop), got {a}")
-        fs = self.param("flatten_span")
-        if fs not in (1, 2, 3) or isinstance(fs, bool):
-            raise ValueError(f"flatten_span must be 1, 2 or 3 (the 2-bit span field), got {fs!r}")
-        e = self.param("expansion_passes")
-        if isinstance(e, bool) or not isinstance(e, int) or e < 0:
-            raise ValueError(f"expansion_passes must be an int >= 0, got {e!r}")
-        for name in ("expansion_subset_only", "flatten", "keep_stages", "compress", "merge_memo", "expansion_memo"):
-            if not isinstance(self.param(name), bool):
-                raise TypeError(f"{name} must be a bool")
-        m = self.param("max_memory_bytes")
-        if isinstance(m, bool) or not isinstance(m, int) or m <= 0:
-            raise ValueError(f"max_memory_bytes must be a positive int, got {m!r}")
-
     def density(self, name):
         x = self.param(name)
         return float(PRESETS[self.param("preset")][name] if x is None else x)
 
     def _modules(self):
-        return [K]
+        return [G, K]
 
     # ---- helpers
     def _mem_check(self, what, nbytes):
-        if nbytes > self.param("max_memory_bytes"):
-            raise MemoryError(f"irregular_grid: {what} needs {nbytes / 2**20:.1f} MiB > max_memory_bytes "
-                              f"({self.param('max_memory_bytes') / 2**20:.1f} MiB)")
+        check_budget("irregular_grid", nbytes, self.param("max_memory_bytes"), what,
+                     lower="top_density / second_density")
 
     def _launch(self, kernel, dim, inputs):
         wp.launch(kernel, dim, inputs, device=self.device)
@@ -268,28 +230,16 @@ class IrregularGridAccel(Accel):
         )
 
     def _scene_box(self, verts, n):
-        dev = self.device
-        lo = wp.full(3, float("inf"), dtype=float, device=dev)
-        hi = wp.full(3, float("-inf"), dtype=float, device=dev)
-        self._launch(K.k_scene_bounds, n, [verts, lo, hi])
-        b0lo = lo.numpy().astype(np.float64)
-        b0hi = hi.numpy().astype(np.float64)
-        e = b0hi - b0lo
-        emax = float(e.max())
-        if not emax > 0.0:  # every triangle is one point
-            emax = max(1.0, float(np.abs(b0lo).max()) * 1e-3)
-        # flat-scene guard: a zero extent would give an infinite resolution and a zero-size voxel
-        e = np.maximum(e, 1e-4 * emax)
-        dims = np.maximum(1, np.floor(_resolution(e, self.density("top_density"), n))).astype(np.int64)
+        # padded scene box and Cleary's top resolution (grid_common.grid_setup), dims made even
+        bmin, bmax, dims = grid_setup(verts, self.density("top_density") * n, MAX_VRES)
         dims += dims % 2
+        # top-level voxel-map words are map targets; cap before the top grid is sized
+        ntop = check_size(KIND, f"top cells {tuple(int(d) for d in dims)}", int(np.prod(dims)), "top_density",
+                          MAX_TARGET - 1)
         # cap so the top grid cannot exhaust memory on absurd aspect ratios
-        self._mem_check("top grid", int(np.prod(dims)) * 40)
-        pad = np.maximum(0.001 * e, 64.0 * np.spacing(np.maximum(np.abs(b0lo), np.abs(b0hi)).astype(np.float32)))
-        bmin = (b0lo - pad).astype(np.float32)
-        bmax = (b0hi + pad).astype(np.float32)
+        self._mem_check("top grid", ntop * 40)
         self._bmin, self._bmax = bmin, bmax
         self._dims = dims
-        self._ext = bmax.astype(np.float64) - bmin.astype(np.float64)
         info = K.GridInfo()
         info.bmin = wp.vec3(*bmin.tolist())
         info.bmax = wp.vec3(*bmax.tolist())
@@ -301,10 +251,12 @@ class IrregularGridAccel(Accel):
         dims = self._dims
         ntop = int(np.prod(dims))
         self._ntop = ntop
-        top_scale = wp.vec3(*(dims / self._ext).astype(np.float32).tolist())
+        top_size, top_inv = cell_sizes(self._bmin, self._bmax, dims)
+        top_scale = wp.vec3(*top_inv.tolist())
         counts = wp.zeros(n + 1, dtype=int, device=dev)
         self._launch(K.k_top_count, n, [verts, info.bmin, top_scale, info.dims, counts])
-        offsets, r0 = _scan(counts, n)
+        # a triangle's bbox touches at most every top cell
+        offsets, r0 = _scan(counts, n, n * ntop, "top-level references", "top_density")
         self._mem_check("top-level references", r0 * 16)
         ref_prim = wp.empty(max(r0, 1), dtype=int, device=dev)
         ref_cell = wp.empty(max(r0, 1), dtype=int, device=dev)
@@ -316,7 +268,7 @@ class IrregularGridAccel(Accel):
             max_shift += 1
         depth = wp.empty(ntop, dtype=int, device=dev)
         max_depth = wp.zeros(1, dtype=int, device=dev)
-        cell_ext = wp.vec3(*(self._ext / dims).tolist())
+        cell_ext = wp.vec3(*top_size.tolist())
         self._launch(K.k_top_depth, ntop, [cell_ext, self.density("second_density"), max_shift, cell_count, depth,
                                             max_depth])
         s = int(max_depth.numpy()[0])
@@ -325,8 +277,9 @@ class IrregularGridAccel(Accel):
         self._vres = vres
         info.shift = s
         info.vres = wp.vec3i(*vres.tolist())
-        info.h = wp.vec3(*(self._ext / vres).astype(np.float32).tolist())
-        info.g = wp.vec3(*(vres / self._ext).astype(np.float32).tolist())
+        h, g = cell_sizes(self._bmin, self._bmax, vres)
+        info.h = wp.vec3(*h.tolist())
+        info.g = wp.vec3(*g.tolist())
         self.info = info
         lvl_lo = wp.empty(ntop, dtype=wp.vec3i, device=dev)
         self._launch(K.k_top_cells, ntop, [info, lvl_lo])
@@ -357,11 +310,14 @@ class IrregularGridAccel(Accel):
                 self._launch(K.k_classify, nrefs, [verts, info, ref_prim, ref_cell, lvl_lo, half, remaining, split,
                                                     kflag, mask, nchild, nrefs])
             self._launch(K.k_dec_remaining, self._ntop, [remaining])
-            split_off, nsplit = _scan(split, ncells)
+            split_off, nsplit = _scan(split, ncells, ncells, "splitting cells")
+            kept_off, nkept = _scan(kflag, nrefs, nrefs, "kept references")
+            # a reference goes to at most 8 children
+            child_off, nchildren = _scan(nchild, nrefs, 8 * nrefs, "octree child references", "second_density")
             if nsplit > 0:
-                self._mem_check("octree level", 8 * nsplit * 40 + nrefs * 40)
-            kept_off, nkept = _scan(kflag, nrefs)
-            child_off, nchildren = _scan(nchild, nrefs)
+                # the next level's cells are voxel-map words too (map targets)
+                check_size(KIND, "voxel-map words", offset + ncells + 8 * nsplit, "second_density", MAX_TARGET - 1)
+                self._mem_check("octree level", 8 * nsplit * 40 + nrefs * 40 + nchildren * 8)
             out_prim = wp.empty(max(nkept, 1), dtype=int, device=dev)
             out_cell = wp.empty(max(nkept, 1), dtype=int, device=dev)
             new_prim = wp.empty(max(nchildren, 1), dtype=int, device=dev)
@@ -383,10 +339,11 @@ class IrregularGridAccel(Accel):
     def _concat(self, levels, kept):
         dev = self.device
         last = levels[-1]
-        words = last[5] + last[3]
-        self._mem_check("initial grid", words * 60)
-        if words >= MAX_TARGET:
-            raise MemoryError(f"irregular_grid: {words} voxel-map words exceed the 29-bit map target")
+        words = check_size(KIND, "voxel-map words", last[5] + last[3], "second_density", MAX_TARGET - 1)
+        nrefs = check_size(KIND, "references", sum(k[2] for k in kept), LOWER)
+        # with merging on, the refs live at the start of the merge pool (unions are appended to it)
+        cap = max(nrefs, 1) if float(self.param("merge_alpha")) <= 0.0 else min(3 * nrefs + 1024, I32_MAX)
+        self._mem_check("initial grid", words * 60 + cap * 4)
         g_lo = wp.empty(words, dtype=wp.vec3i, device=dev)
         g_side = wp.empty(words, dtype=int, device=dev)
         g_leaf = wp.zeros(words + 1, dtype=int, device=dev)
@@ -394,19 +351,16 @@ class IrregularGridAccel(Accel):
         for lo, split, split_off, count, side, offset in levels:
             self._launch(K.k_level_to_global, count, [lo, split, split_off, offset, offset + count, side, g_lo, g_side,
                                                        g_leaf, g_child])
-        cid, ncells = _scan(g_leaf, words)
+        cid, ncells = _scan(g_leaf, words, words, "cells")
         voxel_map = wp.empty(words, dtype=int, device=dev)
         # every cell is a leaf word: k_build_map_cells writes all of them, ranges included
         cell_lo = wp.empty(ncells, dtype=wp.vec4i, device=dev)
         cell_hi = wp.empty(ncells, dtype=wp.vec4i, device=dev)
         self._launch(K.k_build_map_cells, words, [g_lo, g_side, g_leaf, g_child, cid, voxel_map, cell_lo, cell_hi])
-        nrefs = sum(k[2] for k in kept)
         if self.param("keep_stages"):  # tests: the input of the counting sort, for a reference sort
             self.concat_input = {"prim": np.concatenate([k[0].numpy()[: k[2]] for k in kept]),
                                  "word": np.concatenate([k[1].numpy()[: k[2]] for k in kept]),
                                  "cid": cid.numpy()[:words].copy()}
-        # with merging on, the refs live at the start of the merge pool (unions are appended to it)
-        cap = max(nrefs, 1) if float(self.param("merge_alpha")) <= 0.0 else 3 * nrefs + 1024
         self._pool = wp.empty(cap, dtype=int, device=dev)
         refs = self._pool[: max(nrefs, 1)]
         if nrefs > 0:
@@ -415,7 +369,7 @@ class IrregularGridAccel(Accel):
             for prim, cell, cnt in kept:
                 if cnt:
                     self._launch(K.k_ref_counts, cnt, [cell, cid, counts])
-            first, _ = _scan(counts, ncells)
+            first, _ = _scan(counts, ncells, nrefs, "references")
             fill = wp.zeros(ncells, dtype=int, device=dev)
             for prim, cell, cnt in kept:
                 if cnt:
@@ -498,7 +452,8 @@ class IrregularGridAccel(Accel):
         n = self._num_cells
         counts = wp.zeros(n + 1, dtype=int, device=dev)
         self._launch(K.k_cell_counts, n, [self._cell_lo, self._cell_hi, counts])
-        first, total = _scan(counts, n)
+        # the cells' refs are ranges of the pool
+        first, total = _scan(counts, n, self._pool_size, "references")
         refs = wp.empty(max(total, 1), dtype=int, device=dev)
         bad = wp.zeros(1, dtype=int, device=dev)
         self._launch(K.k_compact_refs, n, [self._cell_lo, self._cell_hi, self._refs, first, refs, bad])
@@ -521,19 +476,18 @@ class IrregularGridAccel(Accel):
         self._launch(K.k_merge_match, n, [nxt, prv, partner, absorbed])
         self._launch(K.k_merge_sizes, n, [self._cell_lo, self._cell_hi, partner, absorbed, ucount, keep, newcount, n])
         new_index = mb["new_index"][: n + 1]
-        wp.utils.array_scan(keep[: n + 1], new_index, inclusive=False)
-        ncells = int(new_index[n : n + 1].numpy()[0])
+        ncells = checked_scan(keep[: n + 1], new_index, n + 1, n, KIND, "cells", LOWER)
         if ncells == n:
             return  # nothing merged: partner / absorbed are still all clear
         ref_off = mb["ref_off"][: n + 1]
-        wp.utils.array_scan(newcount[: n + 1], ref_off, inclusive=False)
-        nunion = int(ref_off[n : n + 1].numpy()[0])
+        # a union is at most its two cells' refs, disjoint pairs: at most every ref of the pool
+        nunion = checked_scan(newcount[: n + 1], ref_off, n + 1, self._pool_size, KIND, "merged references", LOWER)
         base = self._pool_size
+        need = max(check_size(KIND, "merge pool references", base + nunion, LOWER), 1)
         self._mem_check("merge reference pool", (base + nunion) * 4 * 2)
-        need = max(base + nunion, 1)
         if self._pool.shape[0] < need:
             # geometric growth: the unions of later passes are appended without copying the pool
-            pool = wp.empty(max(need, 2 * base, 1024), dtype=int, device=dev)
+            pool = wp.empty(min(max(need, 2 * base, 1024), I32_MAX), dtype=int, device=dev)
             if base > 0:
                 wp.copy(pool, self._refs, count=base)
             self._pool = pool
@@ -579,13 +533,13 @@ class IrregularGridAccel(Accel):
             offset, count = self._level_words[lv]
             sizes = wp.zeros(count + 1, dtype=int, device=dev)
             self._launch(K.k_node_sizes, count, [old, depth, offset, span, sizes])
-            scanned, total = _scan(sizes, count)
-            self._launch(K.k_node_offsets, count, [old, offset, base, scanned, node_off])
+            # a node takes 8^span words at most
+            scanned, total = _scan(sizes, count, count << (3 * span), "flattened voxel-map words", LOWER,
+                                   MAX_TARGET - 1)
+            base = check_size(KIND, "flattened voxel-map words", base + total, LOWER, MAX_TARGET - 1)
+            self._launch(K.k_node_offsets, count, [old, offset, base - total, scanned, node_off])
             per_level.append((offset, count, scanned, total))
-            base += total
         self._mem_check("flattened voxel map", base * 4)
-        if base >= MAX_TARGET:
-            raise MemoryError(f"irregular_grid: {base} flattened voxel-map words exceed the 29-bit map target")
         new = wp.empty(base, dtype=int, device=dev)
         self._launch(K.k_flat_top, self._ntop, [old, depth, node_off, span, new])
         for offset, count, scanned, total in per_level:

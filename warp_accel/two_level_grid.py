@@ -1,22 +1,22 @@
 """two_level_grid: Kalojanov, Billeter, Slusallek 2011 -- a uniform top grid whose cells each get
 their own leaf resolution, built by sorting (primitive, cell) pairs; nested 3D-DDA traversal."""
 
-import math
 import time
 from contextlib import contextmanager
 
 import numpy as np
 import warp as wp
 
+from .kernels import grid as G
 from .kernels import two_level_grid as K
 
 from .accel import Accel, register
+from .params import Param, check_budget
+from .grid_common import I32_MAX, cell_sizes, check_size, checked_scan, grid_planes, grid_setup
 
-_I32_MAX = 2**31 - 1
-
-
-def _is_number(x):
-    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
+KIND = "two_level_grid"
+# (prim, cell) pair counts: the radix sort runs on twice as many int32 keys
+PAIRS_MAX = I32_MAX // 2
 
 
 @register("two_level_grid")
@@ -26,16 +26,15 @@ class TwoLevelGridAccel(Accel):
     any_fn = K.two_level_grid_any_hit
 
     @classmethod
-    def defaults(cls):
+    def schema(cls):
         return {
-            # lambda1: top cells per triangle (Cleary's formula); 1/16 as in the authors' code
-            "top_density": 1.0 / 16.0,
-            # lambda2: leaves per reference of a top cell
-            "leaf_density": 1.2,
-            # drop (leaf, prim) pairs whose triangle misses the leaf box (SAT), not just its bbox
-            "exact_leaf_test": True,
-            # build refuses (ValueError) when its live arrays would exceed this
-            "max_memory_bytes": 4 * 2**30,
+            "top_density": Param(1.0 / 16.0, "lambda1: top cells per triangle (Cleary's formula; 1/16 as in the "
+                                 "authors' code)", "number", lo=0.0, lo_open=True),
+            "leaf_density": Param(1.2, "lambda2: leaves per reference of a top cell", "number", lo=0.0, lo_open=True),
+            "exact_leaf_test": Param(True, "drop (leaf, triangle) pairs whose triangle misses the leaf box (SAT), "
+                                     "not just its bounding box", "bool"),
+            "max_memory_bytes": Param(4 * 2**30, "live arrays (kept + temporary), checked before each allocation",
+                                      "bytes"),
         }
 
     @classmethod
@@ -49,8 +48,6 @@ class TwoLevelGridAccel(Accel):
         (geometry.grid_plane: org + float(i) * cell_size, two float32 roundings), and the leaf planes
         of up to a few non-empty top cells (grid_plane(top cell corner, cell_size / res, i)); at most
         max_per_axis per axis."""
-        from .uniform_grid import grid_planes
-
         org = np.array([self.handle.org[k] for k in range(3)], np.float32)
         size = np.array([self.handle.cell_size[k] for k in range(3)], np.float32)
         dims = [int(self.handle.dims[k]) for k in range(3)]
@@ -72,24 +69,8 @@ class TwoLevelGridAccel(Accel):
             out.append(p.astype(np.float32))
         return out
 
-    def _check_params(self):
-        super()._check_params()
-        for name in ("top_density", "leaf_density"):
-            v = self.param(name)
-            if not _is_number(v):
-                raise TypeError(f"{name} must be a number, got {type(v).__name__}")
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be finite and > 0, got {v!r}")
-        if not isinstance(self.param("exact_leaf_test"), (bool, np.bool_)):
-            raise TypeError(f"exact_leaf_test must be a bool, got {type(self.param('exact_leaf_test')).__name__}")
-        m = self.param("max_memory_bytes")
-        if not isinstance(m, (int, np.integer)) or isinstance(m, bool):
-            raise TypeError(f"max_memory_bytes must be an int, got {type(m).__name__}")
-        if m <= 0:
-            raise ValueError(f"max_memory_bytes must be > 0, got {m}")
-
     def _modules(self):
-        return [K]
+        return [G, K]
 
     # ---- build helpers
     @contextmanager
@@ -102,12 +83,9 @@ class TwoLevelGridAccel(Accel):
     def _alloc(self, n, dtype=int, what=""):
         """wp.empty after checking the live total (kept + temporary arrays) against max_memory_bytes."""
         nbytes = int(n) * wp.types.type_size_in_bytes(dtype)
-        if self._live + nbytes > self.param("max_memory_bytes"):
-            raise ValueError(
-                f"two_level_grid: {what} needs {nbytes / 2**20:.1f} MiB on top of {self._live / 2**20:.1f} MiB, "
-                f"over max_memory_bytes = {self.param('max_memory_bytes') / 2**20:.1f} MiB "
-                f"(lower top_density / leaf_density)"
-            )
+        check_budget(KIND, self._live + nbytes, self.param("max_memory_bytes"),
+                     f"{what} ({nbytes / 2**20:.1f} MiB on top of {self._live / 2**20:.1f} MiB live)",
+                     lower="top_density / leaf_density")
         self._live += nbytes
         return wp.empty(max(int(n), 1), dtype=dtype, device=self.device)
 
@@ -115,18 +93,10 @@ class TwoLevelGridAccel(Accel):
         for a in arrays:
             self._live -= a.size * wp.types.type_size_in_bytes(a.dtype)
 
-    def _scan_total(self, counts, offsets, n, max_count, what):
-        """Exclusive scan of counts[:n] into offsets; returns the total (two scalars read back).
-        Where n * max_count could pass int32, the total is first checked in float64."""
-        if n * max_count > _I32_MAX // 2:
-            total = wp.zeros(1, dtype=wp.float64, device=self.device)
-            wp.launch(K.sum_counts, n, [counts, total], device=self.device)
-            t = float(total.numpy()[0])
-            if t > _I32_MAX // 2:
-                raise ValueError(f"two_level_grid: {t:.0f} {what} overflow int32; lower top_density / leaf_density")
-        wp.utils.array_scan(counts, offsets, inclusive=False)
-        total = int(offsets[n - 1 : n].numpy()[0]) + int(counts[n - 1 : n].numpy()[0])
-        return total
+    def _scan_total(self, counts, offsets, n, max_count, what, lower, limit=PAIRS_MAX):
+        """Exclusive scan of counts[:n] into offsets; the total as a Python int, checked against limit
+        (in int64 where n * max_count could pass it) before anything is sized from it."""
+        return checked_scan(counts, offsets, n, n * max_count, KIND, what, lower, limit)
 
     def _build(self):
         dev = self.device
@@ -137,30 +107,23 @@ class TwoLevelGridAccel(Accel):
         verts = self.scene.tri_verts_array(dev)  # the build always reads (v0, v1, v2)
         self._live = sum(a.size * wp.types.type_size_in_bytes(a.dtype) for a in {id(a): a for a in (tris.data, verts)}.values())
 
-        # 1. scene box and top grid (one thread), read back as 9 scalars
+        # 1. scene box and top grid (grid_common.grid_setup: padded box, Cleary's resolution)
         with self._pass("top_grid"):
-            box = wp.array(np.array([np.inf] * 3 + [-np.inf] * 3, dtype=np.float32), device=dev)
-            wp.launch(K.scene_bounds, n, [verts, box], device=dev)
-            g = wp.empty(9, dtype=float, device=dev)
-            wp.launch(K.top_grid_setup, 1, [box, float(self.param("top_density")) * n, 1 << 16, g], device=dev)
-            g = g.numpy()
-        org = wp.vec3(*g[0:3])
-        size = wp.vec3(*g[3:6])
-        dims_np = [int(x) for x in g[6:9]]
+            lo, hi, res = grid_setup(verts, float(self.param("top_density")) * n, 1 << 16)
+            size_np, inv_np = cell_sizes(lo, hi, res)
+        org = wp.vec3(*lo.tolist())
+        size = wp.vec3(*size_np.tolist())
+        dims_np = [int(x) for x in res]
         dims = wp.vec3i(*dims_np)
-        inv = wp.vec3(*(1.0 / np.float32(g[3:6])))
-        num_cells = dims_np[0] * dims_np[1] * dims_np[2]
-        if num_cells > _I32_MAX - 1:
-            raise ValueError(f"two_level_grid: top grid {dims_np} has too many cells; lower top_density")
+        inv = wp.vec3(*inv_np.tolist())
+        num_cells = check_size(KIND, f"top cells {tuple(dims_np)}", int(np.prod(res)), "top_density", I32_MAX - 1)
 
         # 2. (prim, top cell) pairs from triangle bounds: count -> scan -> emit -> sort -> ranges
         with self._pass("top_pairs"):
             counts = self._alloc(n, what="top pair counts")
             offsets = self._alloc(n, what="top pair offsets")
             wp.launch(K.count_top_pairs, n, [verts, org, inv, dims, counts], device=dev)
-            r1 = self._scan_total(counts, offsets, n, num_cells, "top-level references")
-            if r1 > _I32_MAX // 2:
-                raise ValueError(f"two_level_grid: {r1} top-level references overflow int32; lower top_density")
+            r1 = self._scan_total(counts, offsets, n, num_cells, "top-level references", "top_density")
             top_keys = self._alloc(2 * r1, what="top pair keys")
             top_vals = self._alloc(2 * r1, what="top pair values")
             wp.launch(K.emit_top_pairs, n, [verts, org, inv, dims, offsets, top_keys, top_vals], device=dev)
@@ -170,7 +133,7 @@ class TwoLevelGridAccel(Accel):
             wp.utils.radix_sort_pairs(top_keys, top_vals, r1)
         with self._pass("top_ranges"):
             top_offsets = self._alloc(num_cells + 1, what="top cell ranges")
-            wp.launch(K.csr_from_sorted, r1 + 1, [top_keys, r1, num_cells, top_offsets], device=dev)
+            wp.launch(G.sorted_key_offsets, r1 + 1, [top_keys, r1, num_cells, top_offsets], device=dev)
 
         # 3. per top cell its leaf resolution from its count and lambda2; leaf offsets by scan
         with self._pass("leaf_resolution"):
@@ -181,9 +144,7 @@ class TwoLevelGridAccel(Accel):
                 K.leaf_resolution, num_cells, [top_offsets, size, float(self.param("leaf_density")), leaf_counts, packed],
                 device=dev,
             )
-            num_leaves = self._scan_total(leaf_counts, first, num_cells, 255**3, "leaves")
-            if num_leaves > _I32_MAX - 1:
-                raise ValueError(f"two_level_grid: {num_leaves} leaves overflow int32; lower leaf_density")
+            num_leaves = self._scan_total(leaf_counts, first, num_cells, 255**3, "leaves", "leaf_density", I32_MAX - 1)
             top_cells = self._alloc(num_cells, dtype=wp.vec2i, what="top cells")
             wp.launch(K.write_top_cells, num_cells, [first, packed, top_cells], device=dev)
             self._free(leaf_counts, packed, first, top_offsets)
@@ -198,9 +159,7 @@ class TwoLevelGridAccel(Accel):
             offsets = self._alloc(r1, what="leaf pair offsets")
             args = [verts, org, size, dims, top_cells, top_keys, top_vals]
             wp.launch(K.count_leaf_pairs, r1, args + [counts], device=dev)
-            cand = self._scan_total(counts, offsets, r1, 255**3, "leaf references")
-            if cand > _I32_MAX // 2:
-                raise ValueError(f"two_level_grid: {cand} leaf references overflow int32; lower leaf_density")
+            cand = self._scan_total(counts, offsets, r1, 255**3, "leaf references", "leaf_density")
             keys = self._alloc(2 * cand, what="leaf pair keys")
             vals = self._alloc(2 * cand, what="leaf pair values")
             wp.launch(K.emit_leaf_pairs, r1, args + [exact, num_leaves, offsets, keys, vals], device=dev)
@@ -210,7 +169,7 @@ class TwoLevelGridAccel(Accel):
             wp.utils.radix_sort_pairs(keys, vals, cand)
         with self._pass("leaf_ranges"):
             leaf_offsets = self._alloc(num_leaves + 1, what="leaf ranges")
-            wp.launch(K.csr_from_sorted, cand + 1, [keys, cand, num_leaves, leaf_offsets], device=dev)
+            wp.launch(G.sorted_key_offsets, cand + 1, [keys, cand, num_leaves, leaf_offsets], device=dev)
             r2 = int(leaf_offsets[num_leaves : num_leaves + 1].numpy()[0])
             refs = self._alloc(r2, what="references")
             wp.copy(refs, vals, count=r2)

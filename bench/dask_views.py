@@ -3,7 +3,7 @@ against workers, and the overheads (scene shipping, per-worker build, per-task l
 same view tasks run in this process without Dask. Prints a markdown table and the fitted model;
 writes every number to --out (JSON).
 
-    python bench/distributed.py [--scene default|room|PATH] [--kind bvh] [--views 96] [--repeats 5]
+    python bench/dask_views.py [--scene default|room|PATH] [--kind bvh] [--views 96] [--repeats 5]
                                 [--sizes 64x48 256x192 512x384] [--workers 1 2] [--out out/distributed.json]
 """
 

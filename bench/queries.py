@@ -29,7 +29,6 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 
@@ -329,15 +328,11 @@ def bench_scene(scene, args, dev):
 
 
 def git_commit():
-    try:
-        here = os.path.dirname(os.path.abspath(__file__))
-        c = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True)
-        d = subprocess.run(["git", "status", "--porcelain"], cwd=here, capture_output=True, text=True)
-        if c.returncode != 0 or not c.stdout.strip():
-            return "unknown"
-        return c.stdout.strip() + (" (uncommitted changes)" if d.stdout.strip() else "")
-    except OSError:
-        return "unknown"
+    """The commit, marked when tracked files differ from it (benchmark.py's rule)."""
+    from benchmark import git_commit as commit, git_dirty
+
+    c = commit() or "unknown"
+    return c + (" (uncommitted changes)" if git_dirty() else "")
 
 
 def g(x):

@@ -48,7 +48,8 @@ def regenerate(text):
         if name not in SECTIONS:
             raise KeyError(f"README block {name!r} has no source in bench/readme_tables.py SECTIONS")
         names.append(name)
-        return m.group(1) + render(name) + m.group(4)
+        text = render(name)
+        return m.group(1) + text + ("" if text.endswith("\n") else "\n") + m.group(4)
 
     return BLOCK.sub(sub, text), names
 

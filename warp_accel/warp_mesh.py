@@ -6,7 +6,7 @@ from .kernels import warp_mesh as K
 import warp as wp
 
 from .accel import Accel, register
-from .params import Param
+from .params import Param, check_budget
 
 
 @register("warp_mesh")
@@ -25,10 +25,15 @@ class WarpMeshAccel(Accel):
             "interval": Param("exact", "exact: tmin <= t < tmax applied exactly to the float64 plane-distance t "
                               "(the reference); warp: Warp's own query and t (the speed reference)", "str",
                               choices=("exact", "warp")),
+            "max_memory_bytes": Param(4 * 2**30, "points, indices and wp.Mesh's native BVH (as "
+                                      "extra_memory_bytes counts it), checked before building", "bytes"),
         }
 
     def _check_params(self):
         super()._check_params()
+        v, n = self.scene.vertices.shape[0], self.scene.num_triangles
+        check_budget("warp_mesh", 12 * v + 12 * n + self.native_bvh_bytes(), self.param("max_memory_bytes"),
+                     f"{n} triangles")
         if self.triangle_test != "watertight":
             raise ValueError("warp_mesh uses Warp's own triangle test; triangle_test='fast' does not apply")
 
@@ -65,10 +70,13 @@ class WarpMeshAccel(Accel):
         self.stats["refit_seconds"] = time.perf_counter() - t0
         return "refit"
 
-    def extra_memory_bytes(self):
-        # wp.Mesh's BVH lives in native memory Warp does not expose. Counted as Warp 1.20's native code
-        # allocates it (mesh.cpp, bvh.cpp): per-triangle bounds (2 x vec3), 2F-1 nodes (two 16-byte
-        # halves + a parent index; allocated for 2F-1 whatever the leaf size), primitive indices.
+    def native_bvh_bytes(self) -> int:
+        """wp.Mesh's BVH in native memory Warp does not expose, counted as Warp 1.20's native code
+        allocates it (mesh.cpp, bvh.cpp): per-triangle bounds (2 x vec3), 2F-1 nodes (two 16-byte
+        halves + a parent index; allocated for 2F-1 whatever the leaf size), primitive indices."""
         n = self.scene.num_triangles
-        self.stats["memory_note"] = "points + indices + native BVH: 24 B/tri bounds + 36 B x (2F-1) nodes + 4 B/tri"
         return 24 * n + 36 * (2 * n - 1) + 4 * n
+
+    def extra_memory_bytes(self):
+        self.stats["memory_note"] = "points + indices + native BVH: 24 B/tri bounds + 36 B x (2F-1) nodes + 4 B/tri"
+        return self.native_bvh_bytes()

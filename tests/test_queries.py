@@ -574,8 +574,8 @@ def test_open_mesh_raises_or_warns():
 
 def test_shared_open_scene_is_refused():
     path = [p for p in shared_scene_paths() if p.endswith("stanford_bunny.ply")]
-    if not path:
-        pytest.skip("shared scenes not available")
+    # the shared scenes are part of the test setup (as in test_real_scenes.py): missing is a failure
+    assert path, f"stanford_bunny.ply not found in {wa.scenes_dir()} (set WARP_ACCEL_SCENES)"
     accel = build_cached(wa.load_scene(path[0]), "bvh")
     with pytest.raises(ValueError, match="open"):
         Q.contains(accel, np.zeros((1, 3), np.float32))

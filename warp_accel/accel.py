@@ -184,6 +184,16 @@ def _kind_of(x):
     return "numpy"
 
 
+def check_vec3_array(a: np.ndarray, name: str) -> np.ndarray:
+    """``a`` if it is a floating-point array of shape (..., 3): the one dtype/shape check of every
+    batch input (rays, points)."""
+    if a.dtype.kind != "f":
+        raise TypeError(f"{name} must be floating point, got dtype {a.dtype}")
+    if a.ndim < 1 or a.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape (..., 3), got {a.shape}")
+    return a
+
+
 def _vec3_array(x, name, device):
     """(array of vec3 on device, input kind, leading shape, host buffer kept alive)."""
     kind = _kind_of(x)
@@ -208,11 +218,7 @@ def _vec3_array(x, name, device):
         if flat.device != device:
             flat = flat.to(device)  # documented copy across devices
         return flat, kind, shape, None
-    a = np.asarray(x)
-    if a.dtype.kind != "f":
-        raise TypeError(f"{name} must be floating point, got dtype {a.dtype}")
-    if a.ndim < 1 or a.shape[-1] != 3:
-        raise ValueError(f"{name} must have shape (..., 3), got {a.shape}")
+    a = check_vec3_array(np.asarray(x), name)
     shape = a.shape[:-1]
     host = np.ascontiguousarray(a.reshape(-1, 3), dtype=np.float32)
     if device.is_cpu:

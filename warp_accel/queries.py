@@ -49,6 +49,7 @@ import numpy as np
 import warp as wp
 
 from . import parallel
+from .accel import check_vec3_array
 
 
 @dataclass
@@ -114,11 +115,7 @@ def _vec3(x, name):
     """(float32 (n, 3) contiguous, leading shape); checks dtype, shape and finiteness."""
     if isinstance(x, wp.array):
         x = x.numpy()
-    a = np.asarray(x)
-    if a.dtype.kind != "f":
-        raise TypeError(f"{name} must be floating point, got dtype {a.dtype}")
-    if a.ndim < 1 or a.shape[-1] != 3:
-        raise ValueError(f"{name} must have shape (..., 3), got {a.shape}")
+    a = check_vec3_array(np.asarray(x), name)
     shape = a.shape[:-1]
     with np.errstate(over="ignore"):
         flat = np.ascontiguousarray(a.reshape(-1, 3), dtype=np.float32)

@@ -111,6 +111,10 @@ def test_stats_have_build_time_and_exact_memory():
         a = wa.build(s, kind)
         assert a.stats["build_seconds"] >= 0.0
         assert a.stats["memory_bytes"] >= 36  # at least the triangle itself
+        # one pass timer for every kind: named passes, inside the build's own time
+        passes = a.stats["pass_seconds"]
+        assert passes and all(t >= 0.0 for t in passes.values()), (kind, passes)
+        assert sum(passes.values()) <= a.stats["build_seconds"] * 1.01 + 1e-4, (kind, passes)
     assert wa.build(s, "brute_force").stats["memory_bytes"] == 36
 
 

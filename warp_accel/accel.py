@@ -2,6 +2,7 @@
 
 
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -320,11 +321,53 @@ class Accel:
         self._check_params()
         self._load_modules()
         wp.synchronize_device(self.device)
+        self.stats["pass_seconds"] = {}
+        self._live_bytes = 0
         t0 = time.perf_counter()
         self._build()
         wp.synchronize_device(self.device)
         self.stats["build_seconds"] = time.perf_counter() - t0
         self.stats["memory_bytes"] = self.memory_bytes()
+
+    # ---- the build runtime every kind uses (one pass timer, one budgeted allocator)
+    @contextmanager
+    def timed_pass(self, name: str):
+        """Times one build pass into ``stats["pass_seconds"][name]`` (summed when a pass repeats, e.g.
+        per level); synchronizes the device so asynchronous (CUDA) launches are counted where they run."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            wp.synchronize_device(self.device)
+            passes = self.stats["pass_seconds"]
+            passes[name] = passes.get(name, 0.0) + time.perf_counter() - t0
+
+    def budget_check(self, what: str, nbytes: int, live: bool = False):
+        """Raises BudgetError before allocating ``nbytes`` for ``what`` when it (plus the bytes the build
+        holds now, with ``live=True``) passes ``max_memory_bytes``; names the parameters to lower."""
+        from .params import check_budget
+
+        total = int(nbytes) + (self._live_bytes if live else 0)
+        if live:
+            what = f"{what} ({int(nbytes) / 2**20:.1f} MiB on top of {self._live_bytes / 2**20:.1f} MiB live)"
+        check_budget(self.kind, total, self.param("max_memory_bytes"), what, lower=self.budget_hint())
+
+    def budget_hint(self) -> str:
+        """The parameters a user lowers to fit the budget (named in BudgetError messages)."""
+        return ""
+
+    def alloc(self, n, dtype=int, what: str = "") -> wp.array:
+        """``wp.empty`` after checking the live total (kept + temporary arrays) against the budget; pair
+        with ``free`` for temporaries so the live total stays the build's real peak."""
+        nbytes = int(n) * wp.types.type_size_in_bytes(dtype)
+        self.budget_check(what, nbytes, live=True)
+        self._live_bytes += nbytes
+        return wp.empty(max(int(n), 1), dtype=dtype, device=self.device)
+
+    def free(self, *arrays):
+        """Marks arrays from ``alloc`` as released (they go when the last reference does)."""
+        for a in arrays:
+            self._live_bytes -= a.size * wp.types.type_size_in_bytes(a.dtype)
 
     # ---- hooks for subclasses
     def _check_params(self):

@@ -28,6 +28,7 @@ class BruteForceAccel(Accel):
 
     def _build(self):
         h = K.BruteForce()
-        h.tris = self.triangles()
+        with self.timed_pass("triangles"):
+            h.tris = self.triangles()
         h.num_tris = self.scene.num_triangles
         self.handle = h

@@ -4,7 +4,6 @@ Pass order: scene box -> top refs (exact filter) -> octree levels -> concatenati
 -> voxel-map flattening -> cell expansion. Every pass is a Warp kernel sequence; the host only reads
 back scalar sizes (scan totals), so builds are deterministic."""
 
-import time
 
 import numpy as np
 import warp as wp
@@ -13,7 +12,7 @@ from .kernels import grid as G
 from .kernels import irregular_grid as K
 
 from .accel import Accel, register
-from .params import Param, check_budget
+from .params import Param
 from .grid_common import I32_MAX, cell_sizes, check_size, checked_scan, grid_setup
 
 PRESETS = {
@@ -132,18 +131,11 @@ class IrregularGridAccel(Accel):
         return [G, K]
 
     # ---- helpers
-    def _mem_check(self, what, nbytes):
-        check_budget("irregular_grid", nbytes, self.param("max_memory_bytes"), what,
-                     lower="top_density / second_density")
+    def budget_hint(self):
+        return "top_density / second_density"
 
     def _launch(self, kernel, dim, inputs):
         wp.launch(kernel, dim, inputs, device=self.device)
-
-    def _tick(self, name):
-        wp.synchronize_device(self.device)
-        now = time.perf_counter()
-        self._pass_seconds[name] = self._pass_seconds.get(name, 0.0) + now - self._t_last
-        self._t_last = now
 
     def _snapshot(self, name):
         if self.param("keep_stages"):
@@ -159,33 +151,31 @@ class IrregularGridAccel(Accel):
         dev = self.device
         n = self.scene.num_triangles
         self.stages = {}
-        self._pass_seconds = {}
-        self._t_last = time.perf_counter()
         tris = self.triangles()
         verts = self.scene.tri_verts_array(dev)  # (v0, v1, v2) whatever the triangle test
         self._verts = verts
 
-        info = self._scene_box(verts, n)
-        self._tick("scene_box")
-        lvl_lo, ref_prim, ref_cell, depth = self._top_refs(verts, n, info)
-        self._tick("top_refs")
-        levels, kept = self._octree(verts, info, lvl_lo, ref_prim, ref_cell, depth)
-        self._tick("octree_levels")
-        self._concat(levels, kept)
-        self._tick("concatenate")
+        with self.timed_pass("scene_box"):
+            info = self._scene_box(verts, n)
+        with self.timed_pass("top_refs"):
+            lvl_lo, ref_prim, ref_cell, depth = self._top_refs(verts, n, info)
+        with self.timed_pass("octree_levels"):
+            levels, kept = self._octree(verts, info, lvl_lo, ref_prim, ref_cell, depth)
+        with self.timed_pass("concatenate"):
+            self._concat(levels, kept)
         self._snapshot("build")
         self.stats["cells_initial"] = self._num_cells
         self.stats["refs_initial"] = self._num_refs
 
-        self._merge()
-        self._tick("merge")
+        with self.timed_pass("merge"):
+            self._merge()
         self._snapshot("merge")
         if self.param("flatten"):
-            self._flatten()
-            self._tick("flatten")
+            with self.timed_pass("flatten"):
+                self._flatten()
             self._snapshot("flatten")
-        self._expand()
-        self._tick("expand")
+        with self.timed_pass("expand"):
+            self._expand()
 
         h = K.IrregularGrid()
         h.tris = tris
@@ -194,9 +184,9 @@ class IrregularGridAccel(Accel):
         h.refs = self._refs
         compact = self.param("compress") and int(max(self._vres)) < 65536
         if compact:
-            cells = wp.empty(self._num_cells + 1, dtype=wp.vec4i, device=self.device)
-            self._launch(K.k_compress, self._num_cells, [self._cell_lo, self._cell_hi, cells])
-            self._tick("compress")
+            with self.timed_pass("compress"):
+                cells = wp.empty(self._num_cells + 1, dtype=wp.vec4i, device=self.device)
+                self._launch(K.k_compress, self._num_cells, [self._cell_lo, self._cell_hi, cells])
             empty = wp.empty(0, dtype=wp.vec4i, device=self.device)
             h.compact, h.cells, h.cell_lo, h.cell_hi = 1, cells, empty, empty
             self.arrays["cells"] = cells
@@ -223,7 +213,6 @@ class IrregularGridAccel(Accel):
             top_dims=tuple(int(x) for x in self._dims),
             virtual_resolution=tuple(int(x) for x in v),
             levels=len(levels),
-            pass_seconds=dict(self._pass_seconds),
             refs_per_triangle=self._num_refs / max(1, n),
             top_density=self.density("top_density"),
             second_density=self.density("second_density"),
@@ -237,7 +226,7 @@ class IrregularGridAccel(Accel):
         ntop = check_size(KIND, f"top cells {tuple(int(d) for d in dims)}", int(np.prod(dims)), "top_density",
                           MAX_TARGET - 1)
         # cap so the top grid cannot exhaust memory on absurd aspect ratios
-        self._mem_check("top grid", ntop * 40)
+        self.budget_check("top grid", ntop * 40)
         self._bmin, self._bmax = bmin, bmax
         self._dims = dims
         info = K.GridInfo()
@@ -257,7 +246,7 @@ class IrregularGridAccel(Accel):
         self._launch(K.k_top_count, n, [verts, info.bmin, top_scale, info.dims, counts])
         # a triangle's bbox touches at most every top cell
         offsets, r0 = _scan(counts, n, n * ntop, "top-level references", "top_density")
-        self._mem_check("top-level references", r0 * 16)
+        self.budget_check("top-level references", r0 * 16)
         ref_prim = wp.empty(max(r0, 1), dtype=int, device=dev)
         ref_cell = wp.empty(max(r0, 1), dtype=int, device=dev)
         cell_count = wp.zeros(ntop, dtype=int, device=dev)
@@ -317,7 +306,7 @@ class IrregularGridAccel(Accel):
             if nsplit > 0:
                 # the next level's cells are voxel-map words too (map targets)
                 check_size(KIND, "voxel-map words", offset + ncells + 8 * nsplit, "second_density", MAX_TARGET - 1)
-                self._mem_check("octree level", 8 * nsplit * 40 + nrefs * 40 + nchildren * 8)
+                self.budget_check("octree level", 8 * nsplit * 40 + nrefs * 40 + nchildren * 8)
             out_prim = wp.empty(max(nkept, 1), dtype=int, device=dev)
             out_cell = wp.empty(max(nkept, 1), dtype=int, device=dev)
             new_prim = wp.empty(max(nchildren, 1), dtype=int, device=dev)
@@ -343,7 +332,7 @@ class IrregularGridAccel(Accel):
         nrefs = check_size(KIND, "references", sum(k[2] for k in kept), LOWER)
         # with merging on, the refs live at the start of the merge pool (unions are appended to it)
         cap = max(nrefs, 1) if float(self.param("merge_alpha")) <= 0.0 else min(3 * nrefs + 1024, I32_MAX)
-        self._mem_check("initial grid", words * 60 + cap * 4)
+        self.budget_check("initial grid", words * 60 + cap * 4)
         g_lo = wp.empty(words, dtype=wp.vec3i, device=dev)
         g_side = wp.empty(words, dtype=int, device=dev)
         g_leaf = wp.zeros(words + 1, dtype=int, device=dev)
@@ -484,7 +473,7 @@ class IrregularGridAccel(Accel):
         nunion = checked_scan(newcount[: n + 1], ref_off, n + 1, self._pool_size, KIND, "merged references", LOWER)
         base = self._pool_size
         need = max(check_size(KIND, "merge pool references", base + nunion, LOWER), 1)
-        self._mem_check("merge reference pool", (base + nunion) * 4 * 2)
+        self.budget_check("merge reference pool", (base + nunion) * 4 * 2)
         if self._pool.shape[0] < need:
             # geometric growth: the unions of later passes are appended without copying the pool
             pool = wp.empty(min(max(need, 2 * base, 1024), I32_MAX), dtype=int, device=dev)
@@ -539,7 +528,7 @@ class IrregularGridAccel(Accel):
             base = check_size(KIND, "flattened voxel-map words", base + total, LOWER, MAX_TARGET - 1)
             self._launch(K.k_node_offsets, count, [old, offset, base - total, scanned, node_off])
             per_level.append((offset, count, scanned, total))
-        self._mem_check("flattened voxel map", base * 4)
+        self.budget_check("flattened voxel map", base * 4)
         new = wp.empty(base, dtype=int, device=dev)
         self._launch(K.k_flat_top, self._ntop, [old, depth, node_off, span, new])
         for offset, count, scanned, total in per_level:

@@ -1,7 +1,6 @@
 """kdtree: SAH kd-tree built level by level in Warp kernels; near/far (stack) or kd-restart traversal."""
 
 import math
-import time
 
 import numpy as np
 import warp as wp
@@ -126,13 +125,10 @@ class KdTreeAccel(Accel):
         max_depth = self.max_depth()
         max_refs = int(p("max_ref_factor") * n)
         mem_limit = p("max_memory_bytes")
-        times = {k: 0.0 for k in ("bounds", "morton", "bins", "split", "classify", "scan", "emit", "assemble")}
 
         def timed(name, fn):
-            t0 = time.perf_counter()
-            fn()
-            wp.synchronize_device(dev)
-            times[name] += time.perf_counter() - t0
+            with self.timed_pass(name):
+                fn()
 
         big = 3.0e38
         nd_lo = wp.full(1, wp.vec3(big, big, big), dtype=wp.vec3, device=dev)
@@ -332,11 +328,9 @@ class KdTreeAccel(Accel):
             wp.launch(K.reorder_prims, node_total, [words, off, prims, out], device=dev)
             return out
 
-        t0 = time.perf_counter()
-        all_words = layout()
-        prims = leaf_order(all_words, prims)
-        wp.synchronize_device(dev)
-        times["layout"] = time.perf_counter() - t0
+        with self.timed_pass("layout"):
+            all_words = layout()
+            prims = leaf_order(all_words, prims)
 
         h = K.KdTree()
         h.tris = tris
@@ -368,7 +362,6 @@ class KdTreeAccel(Accel):
             avg_leaf_refs=float(counts[counts > 0].mean()) if (counts > 0).any() else 0.0,
             stopped_by=stopped_by,
             traversal=p("traversal"),
-            pass_seconds=times,
         )
 
     # ---- host-side decoding (tests, debugging): mirrors the node accessors in kernels/kdtree.py

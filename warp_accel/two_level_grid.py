@@ -1,8 +1,6 @@
 """two_level_grid: Kalojanov, Billeter, Slusallek 2011 -- a uniform top grid whose cells each get
 their own leaf resolution, built by sorting (primitive, cell) pairs; nested 3D-DDA traversal."""
 
-import time
-from contextlib import contextmanager
 
 import numpy as np
 import warp as wp
@@ -11,7 +9,7 @@ from .kernels import grid as G
 from .kernels import two_level_grid as K
 
 from .accel import Accel, register
-from .params import Param, check_budget
+from .params import Param
 from .grid_common import I32_MAX, cell_sizes, check_size, checked_scan, grid_planes, grid_setup
 
 KIND = "two_level_grid"
@@ -73,25 +71,8 @@ class TwoLevelGridAccel(Accel):
         return [G, K]
 
     # ---- build helpers
-    @contextmanager
-    def _pass(self, name):
-        t0 = time.perf_counter()
-        yield
-        wp.synchronize_device(self.device)
-        self.stats["pass_seconds"][name] = self.stats["pass_seconds"].get(name, 0.0) + time.perf_counter() - t0
-
-    def _alloc(self, n, dtype=int, what=""):
-        """wp.empty after checking the live total (kept + temporary arrays) against max_memory_bytes."""
-        nbytes = int(n) * wp.types.type_size_in_bytes(dtype)
-        check_budget(KIND, self._live + nbytes, self.param("max_memory_bytes"),
-                     f"{what} ({nbytes / 2**20:.1f} MiB on top of {self._live / 2**20:.1f} MiB live)",
-                     lower="top_density / leaf_density")
-        self._live += nbytes
-        return wp.empty(max(int(n), 1), dtype=dtype, device=self.device)
-
-    def _free(self, *arrays):
-        for a in arrays:
-            self._live -= a.size * wp.types.type_size_in_bytes(a.dtype)
+    def budget_hint(self):
+        return "top_density / leaf_density"
 
     def _scan_total(self, counts, offsets, n, max_count, what, lower, limit=PAIRS_MAX):
         """Exclusive scan of counts[:n] into offsets; the total as a Python int, checked against limit
@@ -101,14 +82,13 @@ class TwoLevelGridAccel(Accel):
     def _build(self):
         dev = self.device
         st = self.stats
-        st["pass_seconds"] = {}
         n = self.scene.num_triangles
         tris = self.triangles()
         verts = self.scene.tri_verts_array(dev)  # the build always reads (v0, v1, v2)
-        self._live = sum(a.size * wp.types.type_size_in_bytes(a.dtype) for a in {id(a): a for a in (tris.data, verts)}.values())
+        self._live_bytes = sum(a.size * wp.types.type_size_in_bytes(a.dtype) for a in {id(a): a for a in (tris.data, verts)}.values())
 
         # 1. scene box and top grid (grid_common.grid_setup: padded box, Cleary's resolution)
-        with self._pass("top_grid"):
+        with self.timed_pass("top_grid"):
             lo, hi, res = grid_setup(verts, float(self.param("top_density")) * n, 1 << 16)
             size_np, inv_np = cell_sizes(lo, hi, res)
         org = wp.vec3(*lo.tolist())
@@ -119,61 +99,61 @@ class TwoLevelGridAccel(Accel):
         num_cells = check_size(KIND, f"top cells {tuple(dims_np)}", int(np.prod(res)), "top_density", I32_MAX - 1)
 
         # 2. (prim, top cell) pairs from triangle bounds: count -> scan -> emit -> sort -> ranges
-        with self._pass("top_pairs"):
-            counts = self._alloc(n, what="top pair counts")
-            offsets = self._alloc(n, what="top pair offsets")
+        with self.timed_pass("top_pairs"):
+            counts = self.alloc(n, what="top pair counts")
+            offsets = self.alloc(n, what="top pair offsets")
             wp.launch(K.count_top_pairs, n, [verts, org, inv, dims, counts], device=dev)
             r1 = self._scan_total(counts, offsets, n, num_cells, "top-level references", "top_density")
-            top_keys = self._alloc(2 * r1, what="top pair keys")
-            top_vals = self._alloc(2 * r1, what="top pair values")
+            top_keys = self.alloc(2 * r1, what="top pair keys")
+            top_vals = self.alloc(2 * r1, what="top pair values")
             wp.launch(K.emit_top_pairs, n, [verts, org, inv, dims, offsets, top_keys, top_vals], device=dev)
-            self._free(counts, offsets)
+            self.free(counts, offsets)
             del counts, offsets
-        with self._pass("top_sort"):
+        with self.timed_pass("top_sort"):
             wp.utils.radix_sort_pairs(top_keys, top_vals, r1)
-        with self._pass("top_ranges"):
-            top_offsets = self._alloc(num_cells + 1, what="top cell ranges")
+        with self.timed_pass("top_ranges"):
+            top_offsets = self.alloc(num_cells + 1, what="top cell ranges")
             wp.launch(G.sorted_key_offsets, r1 + 1, [top_keys, r1, num_cells, top_offsets], device=dev)
 
         # 3. per top cell its leaf resolution from its count and lambda2; leaf offsets by scan
-        with self._pass("leaf_resolution"):
-            leaf_counts = self._alloc(num_cells, what="leaf counts")
-            packed = self._alloc(num_cells, what="leaf resolutions")
-            first = self._alloc(num_cells, what="first leaves")
+        with self.timed_pass("leaf_resolution"):
+            leaf_counts = self.alloc(num_cells, what="leaf counts")
+            packed = self.alloc(num_cells, what="leaf resolutions")
+            first = self.alloc(num_cells, what="first leaves")
             wp.launch(
                 K.leaf_resolution, num_cells, [top_offsets, size, float(self.param("leaf_density")), leaf_counts, packed],
                 device=dev,
             )
             num_leaves = self._scan_total(leaf_counts, first, num_cells, 255**3, "leaves", "leaf_density", I32_MAX - 1)
-            top_cells = self._alloc(num_cells, dtype=wp.vec2i, what="top cells")
+            top_cells = self.alloc(num_cells, dtype=wp.vec2i, what="top cells")
             wp.launch(K.write_top_cells, num_cells, [first, packed, top_cells], device=dev)
-            self._free(leaf_counts, packed, first, top_offsets)
+            self.free(leaf_counts, packed, first, top_offsets)
             del leaf_counts, packed, first, top_offsets
 
         # 4. (prim, leaf) candidates from bboxes, one thread per top-level pair; the exact test
         #    marks dead candidates with key = num_leaves; sort; leaf ranges (CSR); the live refs
         #    are the prefix before the dead ones
         exact = 1 if self.param("exact_leaf_test") else 0
-        with self._pass("leaf_pairs"):
-            counts = self._alloc(r1, what="leaf pair counts")
-            offsets = self._alloc(r1, what="leaf pair offsets")
+        with self.timed_pass("leaf_pairs"):
+            counts = self.alloc(r1, what="leaf pair counts")
+            offsets = self.alloc(r1, what="leaf pair offsets")
             args = [verts, org, size, dims, top_cells, top_keys, top_vals]
             wp.launch(K.count_leaf_pairs, r1, args + [counts], device=dev)
             cand = self._scan_total(counts, offsets, r1, 255**3, "leaf references", "leaf_density")
-            keys = self._alloc(2 * cand, what="leaf pair keys")
-            vals = self._alloc(2 * cand, what="leaf pair values")
+            keys = self.alloc(2 * cand, what="leaf pair keys")
+            vals = self.alloc(2 * cand, what="leaf pair values")
             wp.launch(K.emit_leaf_pairs, r1, args + [exact, num_leaves, offsets, keys, vals], device=dev)
-            self._free(counts, offsets, top_keys, top_vals)
+            self.free(counts, offsets, top_keys, top_vals)
             del counts, offsets, top_keys, top_vals
-        with self._pass("leaf_sort"):
+        with self.timed_pass("leaf_sort"):
             wp.utils.radix_sort_pairs(keys, vals, cand)
-        with self._pass("leaf_ranges"):
-            leaf_offsets = self._alloc(num_leaves + 1, what="leaf ranges")
+        with self.timed_pass("leaf_ranges"):
+            leaf_offsets = self.alloc(num_leaves + 1, what="leaf ranges")
             wp.launch(G.sorted_key_offsets, cand + 1, [keys, cand, num_leaves, leaf_offsets], device=dev)
             r2 = int(leaf_offsets[num_leaves : num_leaves + 1].numpy()[0])
-            refs = self._alloc(r2, what="references")
+            refs = self.alloc(r2, what="references")
             wp.copy(refs, vals, count=r2)
-            self._free(keys, vals)
+            self.free(keys, vals)
             del keys, vals
 
         h = K.TwoLevelGridHandle()

@@ -40,8 +40,9 @@ class WarpMeshAccel(Accel):
     def _build(self):
         pts = self.scene.points_array(self.device)
         idx = self.scene.indices_array(self.device)
-        self.mesh = wp.Mesh(points=pts, indices=idx, bvh_constructor=self.param("bvh_constructor"),
-                            bvh_leaf_size=self.param("bvh_leaf_size"))
+        with self.timed_pass("mesh"):
+            self.mesh = wp.Mesh(points=pts, indices=idx, bvh_constructor=self.param("bvh_constructor"),
+                                bvh_leaf_size=self.param("bvh_leaf_size"))
         self.arrays["points"] = pts
         self.arrays["indices"] = idx
         h = K.WarpMeshHandle()

@@ -77,11 +77,15 @@ def target_of(w: int) -> int:
 
 @wp.func
 def lookup(voxel_map: wp.array(dtype=int), info: GridInfo, v: wp.vec3i) -> int:
-    """Voxel -> owning cell; works for plain (span 1) and flattened (span <= 3) maps."""
+    """Voxel -> owning cell; works for plain (span 1) and flattened (span <= 3) maps. Each level uses
+    >= 1 of the S bits below the top cell, so a valid map ends within S levels; a map that would go
+    deeper is broken and gives -1 (callers stop: the traversal reports it as capped)."""
     s = info.shift
     w = voxel_map[(v[0] >> s) + info.dims[0] * ((v[1] >> s) + info.dims[1] * (v[2] >> s))]
     used = span_of(w)
     while span_of(w) != 0:
+        if used > s:
+            return -1
         k = span_of(w)
         m = (1 << k) - 1
         sh = s - used
@@ -468,6 +472,8 @@ def k_merge_propose(info: GridInfo, voxel_map: wp.array(dtype=int), cell_lo: wp.
         q = wp.vec3i(lo[0], lo[1], lo[2])
         q[axis] = hi[axis]
         m = lookup(voxel_map, info, q)
+        if m < 0:
+            return  # broken map (see lookup): no proposal
     # recorded now, undone below if accepted (an accepted proposer always changes this pass)
     rp[axis] = pass_id
     nb[axis] = m
@@ -517,15 +523,21 @@ def k_merge_init(prv: wp.array(dtype=int), partner: wp.array(dtype=int), absorbe
 
 @wp.kernel
 def k_merge_match(nxt: wp.array(dtype=int), prv: wp.array(dtype=int), partner: wp.array(dtype=int),
-                  absorbed: wp.array(dtype=int)):
-    """Chain heads walk their chain and pair positions (0,1), (2,3), ...: disjoint pairs."""
+                  absorbed: wp.array(dtype=int), broken: wp.array(dtype=int)):
+    """Chain heads walk their chain and pair positions (0,1), (2,3), ...: disjoint pairs. Chains run
+    along +axis, so no walk is longer than the cell count; a longer one counts in ``broken``."""
     c = wp.tid()
     pc = prv[c]
     prv[c] = -1  # reset for the next pass (only this thread reads prv[c])
     if pc >= 0 or nxt[c] < 0:
         return
     cur = c
+    walked = int(0)
     while cur >= 0:
+        walked += 2
+        if walked > nxt.shape[0] + 1:
+            wp.atomic_add(broken, 0, 1)
+            break
         nx = nxt[cur]
         if nx < 0:
             break
@@ -792,6 +804,9 @@ def expand_dir(info: GridInfo, voxel_map: wp.array(dtype=int), box: wp.array(dty
             q[b] = i
             q[e] = j
             m = lookup(voxel_map, info, q)
+            if m < 0:
+                dlim = 0  # broken map (see lookup): no expansion
+                break
             ml4 = box[2 * m]
             mh4 = box[2 * m + 1]
             if positive != 0:
@@ -1066,6 +1081,9 @@ def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float
             if hop or lastc < 0 or not (inside and vis[2] >= clo[2] and vis[2] < chi[2]):
                 cell = lookup(voxel_map, info, vis)
                 cost += 1
+                if cell < 0:
+                    steps = grid.max_steps  # broken map (see lookup): reported as capped below
+                    break
             if cell != lastc:
                 lastc = cell
                 clo, chi, first, end = load_cell(grid, cell)

@@ -451,3 +451,21 @@ def test_issue9_view_and_bounce_rays_exact(scenes):
         assert_finds_what_its_test_finds(sc, KIND, params, o, d, label="camera")
         assert_finds_what_its_test_finds(sc, KIND, params, so, sd, 0.0, stmax, any_hit=True, label="shadow")
         assert_finds_what_its_test_finds(sc, KIND, params, do, dd, label="diffuse")
+
+
+def test_broken_voxel_map_is_capped_not_a_hang():
+    """Every loop has a cap: a voxel map whose words all point at a child block of themselves (a cycle
+    no build makes) ends the look-up after S levels, and the rays say they were capped."""
+    from warp_accel.scenes.procedural import icosphere
+
+    v, f = icosphere(3)
+    accel = wa.build(wa.Scene(v, f), KIND, flatten=False)
+    assert accel.stats["shift"] >= 1
+    o = np.tile(np.float32([0.01, 0.02, 5.0]), (8, 1))
+    d = np.tile(np.float32([0.0, 0.0, -1.0]), (8, 1))
+    assert accel.trace(o, d).capped == 0
+    broken = wp.full(accel.handle.voxel_map.shape[0], (0 << 2) | 1, dtype=int, device=accel.device)
+    accel.handle.voxel_map = broken
+    with pytest.warns(RuntimeWarning, match="step cap"):
+        hits = accel.trace(o, d)
+    assert hits.capped == 8

@@ -396,6 +396,7 @@ class IrregularGridAccel(Accel):
                                                                      "new_id")}
         for k in ("keep", "newcount", "new_index", "ref_off"):
             self._mb[k] = wp.empty(n + 1, dtype=int, device=dev)
+        self._mb["broken"] = wp.zeros(1, dtype=int, device=dev)
         # double buffers (current, next) of the per-cell state
         self._mdb = {"lo": (self._cell_lo, wp.empty(n, dtype=wp.vec4i, device=dev)),
                      "hi": (self._cell_hi, wp.empty(n, dtype=wp.vec4i, device=dev))}
@@ -422,6 +423,8 @@ class IrregularGridAccel(Accel):
             if not (self._num_cells < alpha * before):
                 break
         self.stats["merge_rounds"] = rounds
+        if int(self._mb["broken"].numpy()[0]):
+            raise RuntimeError("irregular_grid: a merge chain longer than the cell count (build bug)")
         if self._merged_any:
             # exact-size arrays (views of the n-sized buffers would keep the buffers alive)
             self._cell_lo = wp.clone(self._cell_lo)
@@ -462,7 +465,7 @@ class IrregularGridAccel(Accel):
             self._rejpass.fill_(wp.vec3i(-1, -1, -1))
         self._launch(K.k_merge_propose, n, [self.info, self._map, self._cell_lo, self._cell_hi, self._refs, axis, sched,
                                             pid, self._stamp, self._rejpass, self._nbr, nxt, prv, ucount])
-        self._launch(K.k_merge_match, n, [nxt, prv, partner, absorbed])
+        self._launch(K.k_merge_match, n, [nxt, prv, partner, absorbed, mb["broken"]])
         self._launch(K.k_merge_sizes, n, [self._cell_lo, self._cell_hi, partner, absorbed, ucount, keep, newcount, n])
         new_index = mb["new_index"][: n + 1]
         ncells = checked_scan(keep[: n + 1], new_index, n + 1, n, KIND, "cells", LOWER)

@@ -564,3 +564,20 @@ def all_triangles(tris: Triangles, ray: Ray, tmin: float, tmax: float, any_hit: 
     if best.prim >= 0:
         best.t = best_t
     return best
+
+
+@wp.func
+def walk_result(best_t: float, best_u: float, best_v: float, best_p: int, cost: int, tests: int, capped: int) -> Hit:
+    """A grid walk's answer: its best hit (a miss while best_p < 0), counters, and whether a loop guard
+    ended it (see geometry.Hit.capped)."""
+    best = empty_hit()
+    best.capped = capped
+    best.cost = cost
+    best.tests = tests
+    if best_p >= 0:
+        best.t = best_t
+        best.prim = best_p
+        best.u = best_u
+        best.v = best_v
+    return best
+

@@ -19,7 +19,7 @@ from .geometry import (INF, Hit, Ray, Triangles, direction_scale, empty_hit, gri
                        make_ray, ray_box, ray_valid, triangle_box_overlap)
 from .grid import (FatAxis, all_triangles, cleary_resolution, fat_block_next, fat_drop_rears, fat_enter, fat_front_time,
                    fat_hold, fat_next_event, fat_radius, fat_rear_time, fat_unpend, fat_walk_start, sweep_too_wide,
-                   tri_bounds, tri_cells)
+                   tri_bounds, tri_cells, walk_result)
 
 
 @wp.struct
@@ -1226,16 +1226,8 @@ def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float
         vis = we.cur
         need_visit = True
 
-    if steps >= grid.max_steps:
-        best.capped = 1  # the walk's guard (never expected): say so, see geometry.Hit.capped
-    best.cost = cost
-    best.tests = tests
-    if best_p >= 0:
-        best.t = best_t
-        best.prim = best_p
-        best.u = best_u
-        best.v = best_v
-    return best
+    # the walk's guard (never expected, or a broken map) reached: say so
+    return walk_result(best_t, best_u, best_v, best_p, cost, tests, wp.where(steps >= grid.max_steps, 1, 0))
 
 
 @wp.func

@@ -12,7 +12,7 @@ import warp as wp
 from .geometry import (Hit, Ray, Triangles, direction_scale, empty_hit, grid_box, grid_plane, intersect_triangle,
                        make_ray, ray_box, ray_valid, triangle_box_overlap)
 from .grid import (all_triangles, cleary_resolution, fat_radius, fat_walk_next, fat_walk_start, sweep_too_wide,
-                   tri_cells)
+                   tri_cells, walk_result)
 
 LEAF_MAX_RES = wp.constant(255)
 SINGLE_LEAF = wp.constant(1 | (1 << 8) | (1 << 16))  # packed 1x1x1
@@ -293,15 +293,7 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
 
     if w.steps >= w.max_steps:
         capped = 1
-    best.capped = capped
-    best.cost = cost
-    best.tests = tests
-    if best_p >= 0:
-        best.t = best_t
-        best.prim = best_p
-        best.u = best_u
-        best.v = best_v
-    return best
+    return walk_result(best_t, best_u, best_v, best_p, cost, tests, capped)
 
 
 @wp.func

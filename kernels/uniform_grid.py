@@ -16,7 +16,7 @@ import warp as wp
 
 from .geometry import (Hit, Ray, Triangles, direction_scale, empty_hit, grid_box, grid_plane, intersect_triangle,
                        make_ray, ray_box, ray_valid, triangle_box_overlap)
-from .grid import all_triangles, fat_radius, fat_walk_next, fat_walk_start, sweep_too_wide, tri_cells
+from .grid import all_triangles, fat_radius, fat_walk_next, fat_walk_start, sweep_too_wide, tri_cells, walk_result
 
 # direct-mapped mailbox: slot = prim & (MAILBOX_SIZE - 1); a power of two
 MAILBOX_SIZE = 8
@@ -172,16 +172,8 @@ def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_h
             break
         w, go = fat_walk_next(w, best_t)
 
-    if w.steps >= w.max_steps:
-        best.capped = 1  # the walk's guard (never expected): say so, see geometry.Hit.capped
-    best.cost = cost
-    best.tests = tests
-    if best_p >= 0:
-        best.t = best_t
-        best.prim = best_p
-        best.u = best_u
-        best.v = best_v
-    return best
+    # the walk's guard (never expected) reached: say so
+    return walk_result(best_t, best_u, best_v, best_p, cost, tests, wp.where(w.steps >= w.max_steps, 1, 0))
 
 
 @wp.func

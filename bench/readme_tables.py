@@ -21,12 +21,18 @@ README = os.path.join(ROOT, "README.md")
 # name -> (JSON file under the repository, module in bench/, function(json) -> markdown)
 SECTIONS = {
     "benchmark": ("docs/benchmark-results.json", "benchmark", lambda m, d: m.markdown(d, summary_only=True)),
+    "pick": ("docs/benchmark-results.json", "pick", lambda m, d: m.markdown(d)),
     "dynamic": ("docs/dynamic.json", "dynamic", lambda m, d: m.markdown(d)),
-    "scale": ("docs/scale/scale.json", "scale", lambda m, d: m.markdown(d, "scale.png", "docs/scale/scale.png")),
+    "scale": ("docs/scale/scale.json", "scale", lambda m, d: _no_title(m.markdown(d, "scale.png", "docs/scale/scale.png"))),
     "queries": ("docs/queries.json", "queries", lambda m, d: m.markdown(d)),
     "distributed": ("docs/distributed.json", "dask_views", lambda m, d: m.markdown(d)),
     "instances": ("docs/instances.json", "instances", lambda m, d: m.markdown(d)),
 }
+def _no_title(md):
+    """A standalone report's markdown inside a README section: its top-level title dropped."""
+    return re.sub(r"\A# [^\n]*\n+", "", md)
+
+
 BLOCK = re.compile(r"(<!-- generated:(\w+) -->\n)(.*?)(<!-- /generated:\2 -->)", re.S)
 
 

@@ -1124,3 +1124,36 @@ def kdtree_closest_hit_prescaled(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float,
 @wp.func
 def kdtree_any_hit_prescaled(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
     return kdtree_query_prescaled(h, o, d, tmin, tmax, 1)
+
+
+def specialized_queries(traverse):
+    """(closest, any, closest_prescaled, any_prescaled) with one traversal compiled in instead of the
+    runtime switch on h.traversal: what a built tree's accel.query_funcs / trace_funcs give."""
+
+    @wp.func
+    def query(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, any_hit: int) -> Hit:
+        s = direction_scale(d)  # as kdtree_query
+        r = traverse(h, make_ray(o, d * s), tmin / s, tmax / s, any_hit)
+        r.t = r.t * s
+        return r
+
+    @wp.func
+    def closest(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+        return query(h, o, d, tmin, tmax, 0)
+
+    @wp.func
+    def anyq(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+        return query(h, o, d, tmin, tmax, 1)
+
+    @wp.func
+    def closest_prescaled(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+        return traverse(h, make_ray(o, d), tmin, tmax, 0)
+
+    @wp.func
+    def any_prescaled(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+        return traverse(h, make_ray(o, d), tmin, tmax, 1)
+
+    return closest, anyq, closest_prescaled, any_prescaled
+
+
+QUERIES = {0: specialized_queries(kdtree_stack), 1: specialized_queries(kdtree_restart)}

@@ -15,9 +15,10 @@ _kernels = {}
 def user_kernel(accel):
     """What a user writes: a kernel of their own module (default options) calling the structure's
     closest-hit and any-hit @wp.func on its handle."""
-    key = type(accel).kind
+    closest, anyhit = accel.query_funcs()
+    key = (accel.handle_type, closest, anyhit)
     if key not in _kernels:
-        handle_type, closest, anyhit = accel.handle_type, accel.closest_fn, accel.any_fn
+        handle_type = accel.handle_type
 
         @wp.kernel(module="unique")
         def shade(h: handle_type, o: wp.array(dtype=wp.vec3), d: wp.array(dtype=wp.vec3),
@@ -60,3 +61,27 @@ def test_user_kernel_with_default_options_is_watertight(kind):
         np.testing.assert_array_equal(prim.numpy() >= 0, ref.prim >= 0)
     else:
         np.testing.assert_array_equal(t.numpy(), ref.t)
+
+
+@pytest.mark.parametrize("kind,params", [("bvh", {"traversal": "stackless"}), ("bvh", {"traversal": "heap"}),
+                                         ("bvh", {"traversal": "ordered", "any_traversal": "stackless"}),
+                                         ("kdtree", {"traversal": "restart"})])
+def test_user_kernel_gets_the_built_variant(kind, params):
+    """query_funcs follow the build's parameters (not the kind's default traversal): a user kernel
+    calling them runs the same code as accel.trace, so its answers are bit-identical to it."""
+    sphere = make_scene("sphere", seed=3)
+    accel = build_cached(sphere, kind, **params)
+    assert accel.query_funcs() != build_cached(sphere, kind).query_funcs()
+    rng = np.random.default_rng(7)
+    o = (rng.random((2000, 3)) * 2.0 - 1.0).astype(np.float32) * 0.5
+    d = rng.normal(size=(2000, 3)).astype(np.float32) * np.float32(1e-3)  # short directions: rescaled
+    t = wp.empty(len(o), dtype=float)
+    prim = wp.empty(len(o), dtype=int)
+    occ = wp.empty(len(o), dtype=int)
+    wp.launch(user_kernel(accel), len(o), [accel.handle, wp.array(o, dtype=wp.vec3), wp.array(d, dtype=wp.vec3), t,
+                                           prim, occ])
+    ref = accel.trace(o, d, tmax=1.0e30)
+    np.testing.assert_array_equal(t.numpy(), ref.t)
+    np.testing.assert_array_equal(prim.numpy(), ref.prim)
+    assert (ref.prim >= 0).mean() > 0.9  # origins inside the closed sphere
+    np.testing.assert_array_equal(occ.numpy(), (accel.trace(o, d, tmax=1.0e30, any_hit=True).prim >= 0).astype(int))

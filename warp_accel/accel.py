@@ -489,11 +489,22 @@ class Accel:
     def extra_memory_bytes(self) -> int:
         return 0
 
-    @classmethod
-    def _trace_kernel(cls):
-        key = cls
+    def trace_funcs(self):
+        """(closest, any): the in-kernel queries ``trace`` runs for this built structure, its chosen
+        variants (traversal, ...) compiled in; they get directions the trace kernel has rescaled."""
+        return type(self).closest_fn, type(self).any_fn
+
+    def query_funcs(self):
+        """(closest_hit, any_hit): this built structure's specialized @wp.funcs for a user kernel, any
+        direction length: ``closest_hit(accel.handle, o, d, tmin, tmax) -> Hit``. The class-level
+        ``closest_fn`` / ``any_fn`` are the kind's defaults; these follow the build's parameters."""
+        return self.trace_funcs()
+
+    def _trace_kernel(self):
+        closest, anyf = self.trace_funcs()
+        key = (self.handle_type, closest, anyf)
         if key not in Accel._kernel_cache:
-            Accel._kernel_cache[key] = make_trace_kernel(cls.handle_type, cls.closest_fn, cls.any_fn)
+            Accel._kernel_cache[key] = make_trace_kernel(self.handle_type, closest, anyf)
         return Accel._kernel_cache[key]
 
     def trace(self, origins, directions, tmin=0.0, tmax=np.inf, any_hit=False, threads=None, validate=True,

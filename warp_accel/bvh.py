@@ -10,7 +10,7 @@ import warp as wp
 
 from .kernels import bvh as K
 
-from .accel import Accel, make_trace_kernel, register
+from .accel import Accel, register
 from .params import Param, check_budget
 
 BUILDERS = ("binned_sah", "sweep_sah", "median")
@@ -140,15 +140,11 @@ class BvhAccel(Accel):
             t = self.param("traversal")
         return auto if t == "auto" else t
 
-    def _trace_kernel(self):
-        """trace() gets a kernel with exactly the chosen traversals inlined (no runtime switch)."""
-        closest = self._traversal("traversal", AUTO_CLOSEST)
-        anyt = self._traversal("any_traversal", AUTO_ANY)
-        key = (type(self), closest, anyt)
-        if key not in Accel._kernel_cache:
-            Accel._kernel_cache[key] = make_trace_kernel(self.handle_type, TRAVERSALS[closest][0],
-                                                         TRAVERSALS[anyt][1])
-        return Accel._kernel_cache[key]
+    def trace_funcs(self):
+        """The chosen closest-hit and any-hit traversals, each compiled in (no runtime switch); the
+        same functions serve user kernels (they rescale the direction themselves)."""
+        return (TRAVERSALS[self._traversal("traversal", AUTO_CLOSEST)][0],
+                TRAVERSALS[self._traversal("any_traversal", AUTO_ANY)][1])
 
     def _build(self):
         dev = self.device

@@ -55,21 +55,12 @@ class InstanceHits(Hits):
 
 
 def _bottom_queries(accel):
-    """(handle type, closest fn, any fn) exactly as the structure's own trace kernel calls them
-    (a kind may pick its traversal per build, e.g. bvh): read from that kernel's closure, which
-    accel.make_trace_kernel builds from them."""
-    handle_type = accel.handle_type
-    closest, anyf = type(accel).closest_fn, type(accel).any_fn
-    try:
-        fn = accel._trace_kernel().func
-        cells = dict(zip(fn.__code__.co_freevars, (c.cell_contents for c in (fn.__closure__ or ()))))
-        closest = cells.get("closest_fn", closest)
-        anyf = cells.get("any_fn", anyf)
-    except (AttributeError, ValueError):  # a kind with its own kernel: its declared queries
-        pass
-    if handle_type is None or closest is None or anyf is None:
+    """(handle type, closest fn, any fn) exactly as the structure's own trace kernel calls them (a kind
+    may pick its traversal per build, e.g. bvh)."""
+    closest, anyf = accel.trace_funcs()
+    if accel.handle_type is None or closest is None or anyf is None:
         raise ValueError(f"{accel.kind}: the structure declares no in-kernel queries")
-    return handle_type, closest, anyf
+    return accel.handle_type, closest, anyf
 
 
 def _as_affine(t, i):

@@ -41,6 +41,13 @@ class KdTreeAccel(Accel):
     closest_fn = K.kdtree_closest_hit_prescaled
     any_fn = K.kdtree_any_hit_prescaled
 
+    def trace_funcs(self):
+        """The chosen traversal compiled in (no runtime switch on the handle's traversal field)."""
+        return K.QUERIES[TRAVERSALS[self.param("traversal")]][2:]
+
+    def query_funcs(self):
+        return K.QUERIES[TRAVERSALS[self.param("traversal")]][:2]
+
     @classmethod
     def schema(cls):
         return {

@@ -31,6 +31,20 @@ def kinds() -> list[str]:
     return known + sorted(k for k in _REGISTRY if k not in order)
 
 
+def pass_timer(device, times: dict):
+    """``timed(name, fn)``: runs ``fn``, waits for ``device``, adds the seconds to ``times[name]`` (a
+    build's ``pass_seconds``) and returns what ``fn`` returned."""
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        out = fn()
+        wp.synchronize_device(device)
+        times[name] = times.get(name, 0.0) + time.perf_counter() - t0
+        return out
+
+    return timed
+
+
 def build(scene: Scene, kind: str, device=None, **params) -> "Accel":
     if not isinstance(scene, Scene):
         raise TypeError(f"scene must be a warp_accel.Scene, got {type(scene).__name__}")
@@ -415,13 +429,14 @@ class Accel:
             wp.load_module(m, device=self.device)
         wp.load_module(self._trace_kernel().module, device=self.device)
 
-    def triangles(self):
-        """The Triangles struct in the layout chosen by ``triangle_test`` (memory counted once)."""
+    def triangles(self, verts=None):
+        """The Triangles struct in the layout chosen by ``triangle_test`` (memory counted once), of the
+        scene's triangles or of ``verts`` (3 vec3 per triangle, e.g. reordered by the structure)."""
         from .kernels.geometry import Triangles
         from .kernels.brute_force import precompute_fast
 
         tris = Triangles()
-        src = self.scene.tri_verts_array(self.device)
+        src = self.scene.tri_verts_array(self.device) if verts is None else verts
         if self.triangle_test == "fast":
             data = wp.empty_like(src)
             wp.launch(precompute_fast, self.scene.num_triangles, [src, data], device=self.device)

@@ -435,12 +435,3 @@ def bih_closest_hit(h: Bih, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) ->
 def bih_any_hit(h: Bih, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
     return bih_query(h, o, d, tmin, tmax, 1)
 
-
-@wp.func
-def bih_closest_hit_prescaled(h: Bih, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return bih_query_prescaled(h, o, d, tmin, tmax, 0)
-
-
-@wp.func
-def bih_any_hit_prescaled(h: Bih, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return bih_query_prescaled(h, o, d, tmin, tmax, 1)

@@ -45,8 +45,9 @@ class BihAccel(Accel):
     queries: ``bih_closest_hit(accel.handle, o, d, tmin, tmax)`` and ``bih_any_hit``."""
 
     handle_type = K.Bih
-    closest_fn = K.bih_closest_hit_prescaled
-    any_fn = K.bih_any_hit_prescaled
+    # the trace kernel has scaled the direction already; the query's own rescale is then one compare
+    closest_fn = K.bih_closest_hit
+    any_fn = K.bih_any_hit
 
     @classmethod
     def schema(cls):

@@ -65,10 +65,9 @@ class BihAccel(Accel):
 
     @classmethod
     def variants(cls):
-        """Default; leaves of one triangle wherever possible (the SAH leaf test never runs: deepest
-        trees, most plane crossings); a depth limit that forces big leaves (the max_depth path)."""
-        return [("default", {}), ("leaf=1", {"max_leaf_size": 1, "cost_ratio": 1e6}),
-                ("depth=3", {"max_depth": 3})]
+        """One traversal and one builder: the parameters change the tree, not the code that runs (the
+        index-split and depth-limit paths are data-driven; tests/test_bih.py builds them)."""
+        return [("default", {})]
 
     def planes(self):
         """Both clip planes of every inner node on its axis, as stored, and the root box faces."""

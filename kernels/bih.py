@@ -12,12 +12,16 @@ Every triangle is in exactly one leaf (no references, no duplication): the trian
 leaf order, ``tri_ids`` maps a hit back to the scene's triangle index. The two children's intervals
 may overlap (left max > right min) or leave a gap (left max < right min: empty space cut off).
 
-Build (global heuristic of the paper): each node carries a spatial candidate box (the root box,
+Build, split="middle" (the paper's global heuristic): each node carries a spatial candidate box (the root box,
 halved at every split, independent of the triangles); it is split in the middle of its longest
 axis and triangles go left or right by the centre of their bounding box. When one side would be
 empty the candidate box is replaced by the other half and split again, without making a node (all
 box centres lie in that half, so only the node's centre bounds are needed: no pass over the
-triangles per halving). A node whose box centres coincide is split by index (halves of its list).
+triangles per halving). split="sah" (the default, measured faster to trace): box centres binned per
+axis, each bin keeping its count and the max / min of its triangles' bounds, so the prefix max and
+suffix min at every bin boundary are the two planes that split would have; the cheapest by
+clipped-box area x count wins. A node whose box centres coincide is split by index (halves of its
+list).
 The local SAH on the two planes actually found decides leaves (split only where 1 + the children's
 area-weighted intersection costs beat the leaf's), below max_leaf_size; max_depth forces a leaf.
 
@@ -33,7 +37,7 @@ import warp as wp
 
 from .geometry import INF, Hit, Ray, Triangles, direction_scale, empty_hit, make_ray, ray_box, ray_valid, test_prim
 from .bvh import longest_axis
-from .kdtree import PAD_ABS, PAD_REL, box_area, plane_recips
+from .kdtree import PAD_ABS, PAD_REL, bin_of, box_area, plane_recips
 
 # The traversal pushes at most one node per tree level: the builder caps the depth at this size.
 STACK_SIZE = wp.constant(64)
@@ -48,6 +52,8 @@ HALVING_CAP = wp.constant(64)
 KIND_LEAF = wp.constant(0)
 KIND_MIDDLE = wp.constant(1)
 KIND_INDEX = wp.constant(2)
+KIND_SAH = wp.constant(3)  # split = the first bin of the right child (binned SAH on the planes)
+MAX_BINS = wp.constant(64)  # local sweep storage of sah_choose
 
 
 @wp.struct
@@ -129,10 +135,91 @@ def choose_split(nd_count: wp.array(dtype=int), cand_lo: wp.array(dtype=wp.vec3)
     axis[i] = longest_axis(chi - clo)
 
 
+@wp.func
+def clipped_area(lo: wp.vec3, hi: wp.vec3, scale: float, eps: float) -> float:
+    """Surface area (half) of a box whose extents are scaled by a power of two (exact: no overflow
+    or underflow in scenes of magnitude 1e20 or 1e-20), each at least eps (flat boxes still rank)."""
+    e = (hi - lo) * scale
+    return box_area(wp.vec3(wp.max(e[0], eps), wp.max(e[1], eps), wp.max(e[2], eps)))
+
+
+@wp.kernel
+def sah_bins(refs: wp.array(dtype=int), ref_node: wp.array(dtype=int), tri_lo: wp.array(dtype=wp.vec3),
+             tri_hi: wp.array(dtype=wp.vec3), nd_count: wp.array(dtype=int), c_lo: wp.array(dtype=wp.vec3),
+             c_hi: wp.array(dtype=wp.vec3), nb: int, depth: int, max_depth: int, cnt: wp.array(dtype=int),
+             bhi: wp.array(dtype=float), blo: wp.array(dtype=float)):
+    """Per node, axis and bin of the box centres: the count, the max upper and min lower bound of the
+    triangles' boxes on that axis (the planes each bin boundary would give)."""
+    j = wp.tid()
+    i = ref_node[j]
+    if nd_count[i] <= 1 or depth >= max_depth:
+        return
+    t = refs[j]
+    c = box_centre(tri_lo, tri_hi, t)
+    lo = c_lo[i]
+    ext = c_hi[i] - lo
+    for k in range(3):
+        if ext[k] > 0.0:
+            q = (i * 3 + k) * nb + bin_of(c[k], lo[k], ext[k], nb)
+            wp.atomic_add(cnt, q, 1)
+            wp.atomic_max(bhi, q, tri_hi[t][k])
+            wp.atomic_min(blo, q, tri_lo[t][k])
+
+
+@wp.kernel
+def sah_choose(nd_count: wp.array(dtype=int), box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3),
+               c_lo: wp.array(dtype=wp.vec3), c_hi: wp.array(dtype=wp.vec3), nb: int, depth: int, max_depth: int,
+               scale: float, eps: float, cnt: wp.array(dtype=int), bhi: wp.array(dtype=float),
+               blo: wp.array(dtype=float), kind: wp.array(dtype=int), axis: wp.array(dtype=int),
+               split: wp.array(dtype=float)):
+    """Binned SAH on the two planes: for every bin boundary of every axis, the left plane (prefix
+    max) and the right plane (suffix min) clip the node box on that axis; the cheapest boundary by
+    area x count wins (ties: the lower axis, then the lower bin). Coincident centres: index split."""
+    i = wp.tid()
+    kind[i] = KIND_LEAF
+    axis[i] = 0
+    split[i] = 0.0
+    if nd_count[i] <= 1 or depth >= max_depth:
+        return
+    lo = box_lo[i]
+    hi = box_hi[i]
+    ext = c_hi[i] - c_lo[i]
+    suf = wp.empty(shape=MAX_BINS, dtype=float)
+    best = float(INF)
+    for k in range(3):
+        if ext[k] > 0.0:
+            base = (i * 3 + k) * nb
+            r = float(INF)
+            for q in range(nb - 1, 0, -1):
+                r = wp.min(r, blo[base + q])
+                suf[q] = r
+            nl = int(0)
+            l = float(-INF)
+            for q in range(1, nb):
+                nl += cnt[base + q - 1]
+                l = wp.max(l, bhi[base + q - 1])
+                if nl > 0 and nl < nd_count[i]:
+                    lhi = hi
+                    lhi[k] = wp.min(hi[k], l)
+                    rlo = lo
+                    rlo[k] = wp.max(lo[k], suf[q])
+                    c = clipped_area(lo, lhi, scale, eps) * float(nl) + \
+                        clipped_area(rlo, hi, scale, eps) * float(nd_count[i] - nl)
+                    if c < best:
+                        best = c
+                        kind[i] = KIND_SAH
+                        axis[i] = k
+                        split[i] = float(q)
+    if kind[i] == KIND_LEAF:
+        kind[i] = KIND_INDEX  # coincident centres (or every centre in one bin): halves of the list
+        axis[i] = longest_axis(hi - lo)
+
+
 @wp.kernel
 def classify(refs: wp.array(dtype=int), ref_node: wp.array(dtype=int), tri_lo: wp.array(dtype=wp.vec3),
              tri_hi: wp.array(dtype=wp.vec3), nd_start: wp.array(dtype=int), nd_count: wp.array(dtype=int),
              kind: wp.array(dtype=int), axis: wp.array(dtype=int), split: wp.array(dtype=float),
+             c_lo: wp.array(dtype=wp.vec3), c_hi: wp.array(dtype=wp.vec3), nb: int,
              right: wp.array(dtype=int), cnt_l: wp.array(dtype=int), lmax: wp.array(dtype=float),
              rmin: wp.array(dtype=float)):
     """Side of each triangle (right[j] = 1: right child) and the two clip planes (atomic max of the
@@ -149,6 +236,10 @@ def classify(refs: wp.array(dtype=int), ref_node: wp.array(dtype=int), tri_lo: w
     if k == KIND_MIDDLE:
         if box_centre(tri_lo, tri_hi, t)[a] >= split[i]:
             side = 1
+    elif k == KIND_SAH:
+        lo = c_lo[i][a]
+        if bin_of(box_centre(tri_lo, tri_hi, t)[a], lo, c_hi[i][a] - lo, nb) >= int(split[i]):
+            side = 1
     elif j - nd_start[i] >= nd_count[i] // 2:
         side = 1
     right[j] = side
@@ -157,14 +248,6 @@ def classify(refs: wp.array(dtype=int), ref_node: wp.array(dtype=int), tri_lo: w
         wp.atomic_max(lmax, i, tri_hi[t][a])
     else:
         wp.atomic_min(rmin, i, tri_lo[t][a])
-
-
-@wp.func
-def clipped_area(lo: wp.vec3, hi: wp.vec3, scale: float, eps: float) -> float:
-    """Surface area (half) of a box whose extents are scaled by a power of two (exact: no overflow
-    or underflow in scenes of magnitude 1e20 or 1e-20), each at least eps (flat boxes still rank)."""
-    e = (hi - lo) * scale
-    return box_area(wp.vec3(wp.max(e[0], eps), wp.max(e[1], eps), wp.max(e[2], eps)))
 
 
 @wp.kernel

@@ -49,10 +49,11 @@ def rays(s, rng, n):
 
 
 # ---------------------------------------------------------------- structure
+@pytest.mark.parametrize("split", ["middle", "sah"])
 @pytest.mark.parametrize("name", SCENES + ["identical", "big_soup"])
-def test_every_triangle_in_one_leaf_inside_its_clip_box(name):
+def test_every_triangle_in_one_leaf_inside_its_clip_box(name, split):
     s = scene(name)
-    a = build_cached(s, "bih")
+    a = build_cached(s, "bih", split=split)
     n = s.num_triangles
     leaves = a.leaves()
     ids = np.concatenate([p for _, _, p in leaves])
@@ -67,12 +68,13 @@ def test_every_triangle_in_one_leaf_inside_its_clip_box(name):
     assert a.stats["memory_bytes"] <= a.build_bytes_estimate()
 
 
+@pytest.mark.parametrize("split", ["middle", "sah"])
 @pytest.mark.parametrize("name", ["room", "identical", "big_soup"])
-def test_planes_are_the_bounds_of_the_triangles_below(name):
+def test_planes_are_the_bounds_of_the_triangles_below(name, split):
     """Left plane = max of the left subtree's triangle boxes on the node's axis, right plane = min
     of the right subtree's (bit for bit); planes() returns exactly these (plus the root box)."""
     s = scene(name)
-    a = build_cached(s, "bih")
+    a = build_cached(s, "bih", split=split)
     w, f = decode(a)
     tlo, thi = tri_boxes(s)
     ids = a.arrays["tri_ids"].numpy()
@@ -99,9 +101,20 @@ def test_planes_are_the_bounds_of_the_triangles_below(name):
         assert (f[inner, 1] > f[inner, 2]).sum() > 0
 
 
-def test_coincident_centres_split_by_index():
-    a = build_cached(scene("identical"), "bih", max_leaf_size=4, cost_ratio=1e6)
+@pytest.mark.parametrize("split", ["middle", "sah"])
+def test_coincident_centres_split_by_index(split):
+    a = build_cached(scene("identical"), "bih", max_leaf_size=4, cost_ratio=1e6, split=split)
     assert a.stats["max_leaf_refs"] <= 4 and a.stats["depth"] >= 6
+
+
+def test_sah_bins_validated_and_budgeted():
+    s = scene("room")
+    with pytest.raises(ValueError):
+        wa.build(s, "bih", split="sah", bins=K.MAX_BINS + 1)
+    with pytest.raises(ValueError):
+        wa.build(s, "bih", split="median")
+    mid = build_cached(s, "bih", split="middle")
+    assert build_cached(s, "bih", split="sah").build_bytes_estimate() > mid.build_bytes_estimate()
 
 
 def test_deterministic():
@@ -147,7 +160,8 @@ def test_bad_parameters_and_budget_before_building():
 
 # ---------------------------------------------------------------- rays
 @pytest.mark.parametrize("name", ["room", "big_soup", "identical"])
-@pytest.mark.parametrize("params", [{}, {"max_leaf_size": 1, "cost_ratio": 1e6}], ids=["default", "leaf1"])
+@pytest.mark.parametrize("params", [{}, {"split": "middle", "max_leaf_size": 1, "cost_ratio": 1e6}],
+                         ids=["default", "middle-leaf1"])
 def test_agrees_with_brute_force(name, params):
     s = scene(name)
     rng = np.random.default_rng(5)
@@ -169,7 +183,7 @@ def test_closest_hit_continues_past_the_near_child():
                     [1.3, 0.2, -0.5], [1.5, 0.2, -0.5], [1.3, 0.4, -0.5],  # small: centre x = 1.4
                     [5, 5, 5], [5.1, 5, 5], [5, 5.1, 5]])
     s = wa.Scene(v, np.arange(9, dtype=np.int32).reshape(3, 3), name="overlap")
-    a = wa.build(s, "bih", max_leaf_size=1, cost_ratio=1e6)
+    a = wa.build(s, "bih", max_leaf_size=1, cost_ratio=1e6, split="middle")
     o = np.float32([[1.35, 0.25, -5.0]])
     d = np.float32([[0.0, 0.0, 1.0]])
     h = a.trace(o, d)

@@ -13,6 +13,7 @@ from .accel import Accel, pass_timer, register
 from .params import Param, check_budget
 
 NODE_BYTES = 12
+SPLITS = ("middle", "sah")
 # Bytes the build holds per triangle at its peak, from the arrays _build allocates (a tree has at
 # most 2N - 1 nodes: no leaf is empty; a level at most N nodes, its children at most N):
 _BUILD_BYTES_PER_TRI = (
@@ -37,11 +38,11 @@ def _scalar(a, i):
 class BihAccel(Accel):
     """Bounding interval hierarchy: two clip planes per node (the left child's max and the right
     child's min on one axis), 12-byte nodes, every triangle in exactly one leaf (stored in leaf
-    order; ``tri_ids`` maps back to scene indices). The build is the paper's global heuristic, in
-    kernels per level: box centre bounds -> split in the middle of the spatial candidate box's
-    longest axis (halved without a node while one side would be empty) -> classify by box centre
-    with atomic min/max of the planes -> the local SAH on those planes decides leaves (up to
-    max_leaf_size) -> scans -> emit. Nodes are breadth-first (pairs of siblings adjacent). In-kernel
+    order; ``tri_ids`` maps back to scene indices). The build, in kernels per level: box centre
+    bounds -> the split: binned SAH on the planes each bin boundary gives (default), or the paper's
+    global heuristic, the middle of the spatial candidate box's longest axis (halved without a node
+    while one side would be empty) -> classify by box centre with atomic min/max of the planes ->
+    the local SAH on those planes decides leaves (up to max_leaf_size) -> scans -> emit. Nodes are breadth-first (pairs of siblings adjacent). In-kernel
     queries: ``bih_closest_hit(accel.handle, o, d, tmin, tmax)`` and ``bih_any_hit``."""
 
     handle_type = K.Bih
@@ -53,6 +54,12 @@ class BihAccel(Accel):
     def schema(cls):
         return {
             # the BVH's measured ratio (a node visit ~ one watertight test here): the same kind of node
+            # measured (bench, 2 views, one thread): sah traced 1.5x (bunny) and 2.1x (sponza) faster
+            # primary rays than middle, for ~2x the build time
+            "split": Param("sah", "split rule: binned SAH on the two planes, or the paper's global heuristic "
+                           "(middle of the spatial candidate box's longest axis; faster build, slower trace)",
+                           "str", choices=SPLITS),
+            "bins": Param(16, "SAH bins per axis (split='sah')", "int", lo=2, hi=int(K.MAX_BINS)),
             "cost_ratio": Param(1.0, "SAH intersection : traversal cost, deciding leaves from the two planes "
                                 "found", "number", lo=0.0, lo_open=True),
             "max_leaf_size": Param(16, "nodes with more triangles always split (unless at max_depth or "
@@ -65,9 +72,9 @@ class BihAccel(Accel):
 
     @classmethod
     def variants(cls):
-        """One traversal and one builder: the parameters change the tree, not the code that runs (the
-        index-split and depth-limit paths are data-driven; tests/test_bih.py builds them)."""
-        return [("default", {})]
+        """One traversal; the two split rules (the other parameters change the tree, not the code that
+        runs: the index-split and depth-limit paths are data-driven, tests/test_bih.py builds them)."""
+        return [("default", {}), ("middle", {"split": "middle"})]
 
     def planes(self):
         """Both clip planes of every inner node on its axis, as stored, and the root box faces."""
@@ -86,7 +93,11 @@ class BihAccel(Accel):
         return min(d, int(K.STACK_SIZE))
 
     def build_bytes_estimate(self) -> int:
-        return _BUILD_BYTES_PER_TRI * max(1, self.scene.num_triangles) + _BUDGET_FIXED
+        per_tri = _BUILD_BYTES_PER_TRI
+        if self.param("split") == "sah":
+            # count, upper and lower plane per node, axis and bin; a level splits at most N / 2 nodes
+            per_tri += 3 * self.param("bins") * 12 // 2 + 1
+        return per_tri * max(1, self.scene.num_triangles) + _BUDGET_FIXED
 
     def _check_params(self):
         super()._check_params()
@@ -106,6 +117,8 @@ class BihAccel(Accel):
         verts = self.scene.tri_verts_array(dev)
         p = self.param
         max_depth = self.max_depth()
+        sah = p("split") == "sah"
+        nb = int(p("bins"))
         times = {k: 0.0 for k in ("bounds", "split", "classify", "scan", "emit", "assemble")}
 
         timed = pass_timer(dev, times)
@@ -156,8 +169,18 @@ class BihAccel(Accel):
 
             def choose():
                 wp.launch(K.centre_bounds, r, [refs, ref_node, tri_lo, tri_hi, c_lo, c_hi], device=dev)
-                wp.launch(K.choose_split, m, [nd_count, cand_lo, cand_hi, box_lo, box_hi, c_lo, c_hi, depth,
-                                              max_depth, kind, axis, split], device=dev)
+                if sah:
+                    cnt = wp.zeros(m * 3 * nb, dtype=int, device=dev)
+                    bhi = wp.full(m * 3 * nb, -big, dtype=float, device=dev)
+                    blo = wp.full(m * 3 * nb, big, dtype=float, device=dev)
+                    wp.launch(K.sah_bins, r, [refs, ref_node, tri_lo, tri_hi, nd_count, c_lo, c_hi, nb, depth,
+                                              max_depth, cnt, bhi, blo], device=dev)
+                    wp.launch(K.sah_choose, m, [nd_count, box_lo, box_hi, c_lo, c_hi, nb, depth, max_depth,
+                                                float(area_scale), float(area_eps), cnt, bhi, blo, kind, axis,
+                                                split], device=dev)
+                else:
+                    wp.launch(K.choose_split, m, [nd_count, cand_lo, cand_hi, box_lo, box_hi, c_lo, c_hi, depth,
+                                                  max_depth, kind, axis, split], device=dev)
 
             timed("split", choose)
             right = wp.empty(max(r, 1), dtype=int, device=dev)
@@ -166,7 +189,8 @@ class BihAccel(Accel):
             lmax = wp.full(m, -big, dtype=float, device=dev)
             rmin = wp.full(m, big, dtype=float, device=dev)
             timed("classify", lambda: wp.launch(K.classify, r, [
-                refs, ref_node, tri_lo, tri_hi, nd_start, nd_count, kind, axis, split, right, cnt_l, lmax, rmin],
+                refs, ref_node, tri_lo, tri_hi, nd_start, nd_count, kind, axis, split, c_lo, c_hi, nb, right, cnt_l,
+                lmax, rmin],
                 device=dev))
             child_nodes = wp.zeros(m + 1, dtype=int, device=dev)
             leaf_refs = wp.zeros(m + 1, dtype=int, device=dev)
@@ -249,6 +273,7 @@ class BihAccel(Accel):
             avg_leaf_refs=float(counts.mean()) if counts.size else 0.0,
             cost_ratio=float(p("cost_ratio")),
             max_leaf_size=int(p("max_leaf_size")),
+            split=p("split"),
             pass_seconds=times,
         )
 

@@ -94,6 +94,16 @@ def centre_bounds(refs: wp.array(dtype=int), ref_node: wp.array(dtype=int), tri_
     wp.atomic_max(c_hi, ref_node[j], c)
 
 
+@wp.func
+def may_split(i: int, nd_count: wp.array(dtype=int), depth: int, max_depth: int, kind: wp.array(dtype=int),
+              axis: wp.array(dtype=int), split: wp.array(dtype=float)) -> bool:
+    """Node i starts as a leaf; whether a split may be chosen (more than one triangle, above max_depth)."""
+    kind[i] = KIND_LEAF
+    axis[i] = 0
+    split[i] = 0.0
+    return nd_count[i] > 1 and depth < max_depth
+
+
 @wp.kernel
 def choose_split(nd_count: wp.array(dtype=int), cand_lo: wp.array(dtype=wp.vec3), cand_hi: wp.array(dtype=wp.vec3),
                  box_lo: wp.array(dtype=wp.vec3), box_hi: wp.array(dtype=wp.vec3), c_lo: wp.array(dtype=wp.vec3),
@@ -102,10 +112,7 @@ def choose_split(nd_count: wp.array(dtype=int), cand_lo: wp.array(dtype=wp.vec3)
     """The paper's global heuristic: the middle of the candidate box's longest axis; a half that
     would hold no box centre replaces the candidate box (the node keeps its triangles)."""
     i = wp.tid()
-    kind[i] = KIND_LEAF
-    axis[i] = 0
-    split[i] = 0.0
-    if nd_count[i] <= 1 or depth >= max_depth:
+    if not may_split(i, nd_count, depth, max_depth, kind, axis, split):
         return
     lo = cand_lo[i]
     hi = cand_hi[i]
@@ -176,10 +183,7 @@ def sah_choose(nd_count: wp.array(dtype=int), box_lo: wp.array(dtype=wp.vec3), b
     max) and the right plane (suffix min) clip the node box on that axis; the cheapest boundary by
     area x count wins (ties: the lower axis, then the lower bin). Coincident centres: index split."""
     i = wp.tid()
-    kind[i] = KIND_LEAF
-    axis[i] = 0
-    split[i] = 0.0
-    if nd_count[i] <= 1 or depth >= max_depth:
+    if not may_split(i, nd_count, depth, max_depth, kind, axis, split):
         return
     lo = box_lo[i]
     hi = box_hi[i]

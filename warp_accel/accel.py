@@ -32,20 +32,6 @@ def kinds() -> list[str]:
     return known + sorted(k for k in _REGISTRY if k not in order)
 
 
-def pass_timer(device, times: dict):
-    """``timed(name, fn)``: runs ``fn``, waits for ``device``, adds the seconds to ``times[name]`` (a
-    build's ``pass_seconds``) and returns what ``fn`` returned."""
-
-    def timed(name, fn):
-        t0 = time.perf_counter()
-        out = fn()
-        wp.synchronize_device(device)
-        times[name] = times.get(name, 0.0) + time.perf_counter() - t0
-        return out
-
-    return timed
-
-
 def build(scene: Scene, kind: str, device=None, **params) -> "Accel":
     if not isinstance(scene, Scene):
         raise TypeError(f"scene must be a warp_accel.Scene, got {type(scene).__name__}")

@@ -9,7 +9,7 @@ import warp as wp
 from .kernels import bih as K
 from .kernels import kdtree as KD
 
-from .accel import Accel, pass_timer, register
+from .accel import Accel, register
 from .params import Param, check_budget
 
 NODE_BYTES = 12
@@ -119,9 +119,11 @@ class BihAccel(Accel):
         max_depth = self.max_depth()
         sah = p("split") == "sah"
         nb = int(p("bins"))
-        times = {k: 0.0 for k in ("bounds", "split", "classify", "scan", "emit", "assemble")}
 
-        timed = pass_timer(dev, times)
+        def timed(name, fn):
+            with self.timed_pass(name):
+                return fn()
+
         big = 3.0e38
         lo0 = wp.full(1, wp.vec3(big, big, big), dtype=wp.vec3, device=dev)
         hi0 = wp.full(1, wp.vec3(-big, -big, -big), dtype=wp.vec3, device=dev)
@@ -274,7 +276,6 @@ class BihAccel(Accel):
             cost_ratio=float(p("cost_ratio")),
             max_leaf_size=int(p("max_leaf_size")),
             split=p("split"),
-            pass_seconds=times,
         )
 
     # ---- host-side decoding (tests, debugging)

@@ -1,6 +1,7 @@
-"""Grid math shared by the three grids (uniform, two-level, irregular), each idea once: the scene box
-and its padding, Cleary's resolution formula, box -> cell range, sorted keys -> cell ranges, the
-int64 total of a count array, and the conservative ("fat ray") 3D-DDA: one walk state and its step.
+"""Grid math shared by the grids (uniform, hashed, two-level, irregular), each idea once: the scene box
+and its padding, Cleary's resolution formula, box -> cell range, the exact (cell, prim) pairs of a
+regular grid, sorted keys -> cell ranges, the int64 total of a count array, the conservative ("fat
+ray") 3D-DDA: one walk state and its step, and the triangle tests of one cell's references.
 
 Cell planes and boxes themselves come from geometry.grid_plane / grid_box."""
 
@@ -9,8 +10,8 @@ import warp as wp
 # the kernels here are build passes: no adjoints (the @wp.funcs compile into their callers' modules)
 wp.set_module_options({"enable_backward": False})
 
-from .geometry import (BOX_SLACK_REL, INF, Hit, Ray, Triangles, box_abs_max, empty_hit, grid_plane,
-                       intersect_triangle)
+from .geometry import (BOX_SLACK_REL, INF, Hit, Ray, Triangles, box_abs_max, empty_hit, grid_box, grid_plane,
+                       intersect_triangle, ray_box, triangle_box_overlap)
 
 # ---------------------------------------------------------------- scene box, padding, resolution
 # Padding of the scene box, per side and axis, the largest of: a fraction of the axis (no geometry on
@@ -135,6 +136,64 @@ def tri_cells(verts: wp.array(dtype=wp.vec3), p: int, org: wp.vec3, inv: wp.vec3
     """box_cells of triangle p's bounding box."""
     bmin, bmax = tri_bounds(verts, p)
     return box_cells(bmin, bmax, org, inv, res)
+
+
+# ---------------------------------------------------------------- exact cell overlaps: (cell, prim) pairs
+@wp.kernel
+def count_refs(
+    verts: wp.array(dtype=wp.vec3),
+    lo: wp.vec3,
+    size: wp.vec3,
+    inv_size: wp.vec3,
+    res: wp.vec3i,
+    counts: wp.array(dtype=wp.int32),
+    total: wp.array(dtype=wp.int64),
+):
+    """counts[i] = number of cells triangle i overlaps (exact test, so emit writes no dead refs)."""
+    i = wp.tid()
+    v0 = verts[3 * i]
+    v1 = verts[3 * i + 1]
+    v2 = verts[3 * i + 2]
+    a, b = tri_cells(verts, i, lo, inv_size, res)
+    n = int(0)
+    for z in range(a[2], b[2] + 1):
+        for y in range(a[1], b[1] + 1):
+            for x in range(a[0], b[0] + 1):
+                bmin, bmax = grid_box(lo, size, wp.vec3i(x, y, z), wp.vec3i(x + 1, y + 1, z + 1))
+                if triangle_box_overlap(v0, v1, v2, bmin, bmax):
+                    n += 1
+    counts[i] = n
+    # 64-bit total: the int32 scan must not have wrapped (checked on the host)
+    wp.atomic_add(total, 0, wp.int64(n))
+
+
+@wp.kernel
+def emit_refs(
+    verts: wp.array(dtype=wp.vec3),
+    lo: wp.vec3,
+    size: wp.vec3,
+    inv_size: wp.vec3,
+    res: wp.vec3i,
+    offsets: wp.array(dtype=wp.int32),
+    keys: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=wp.int32),
+):
+    """Writes (cell, prim) for every exact overlap at the triangle's scanned offset; the cell loop
+    order equals count_refs', so exactly counts[i] pairs are written."""
+    i = wp.tid()
+    v0 = verts[3 * i]
+    v1 = verts[3 * i + 1]
+    v2 = verts[3 * i + 2]
+    a, b = tri_cells(verts, i, lo, inv_size, res)
+    k = offsets[i]
+    for z in range(a[2], b[2] + 1):
+        for y in range(a[1], b[1] + 1):
+            for x in range(a[0], b[0] + 1):
+                bmin, bmax = grid_box(lo, size, wp.vec3i(x, y, z), wp.vec3i(x + 1, y + 1, z + 1))
+                if triangle_box_overlap(v0, v1, v2, bmin, bmax):
+                    keys[k] = (z * res[1] + y) * res[0] + x
+                    values[k] = i
+                    k += 1
 
 
 # ---------------------------------------------------------------- sizes: sorted keys -> ranges, totals
@@ -564,3 +623,51 @@ def all_triangles(tris: Triangles, ray: Ray, tmin: float, tmax: float, any_hit: 
     if best.prim >= 0:
         best.t = best_t
     return best
+
+
+@wp.func
+def refs_hit(tris: Triangles, refs: wp.array(dtype=wp.int32), j: int, e: int, ray: Ray, tmin: float, best_t: float,
+             best_u: float, best_v: float, best_p: int, any_hit: int):
+    """Tests the triangles refs[j:e] (a cell's references) against the ray in [tmin, best_t):
+    (best_t, best_u, best_v, best_p, tests, done) with the nearest hit so far; done: an any-hit
+    query found one (stop)."""
+    tests = int(0)
+    done = bool(False)
+    bt = best_t
+    bu = best_u
+    bv = best_v
+    bp = best_p
+    k = j
+    while k < e:
+        prim = refs[k]
+        k += 1
+        q = intersect_triangle(tris, ray, prim, tmin, bt)
+        tests += 1
+        if q[0] < bt:
+            bt = q[0]
+            bu = q[1]
+            bv = q[2]
+            bp = prim
+            if any_hit != 0:
+                done = True
+                break
+    return bt, bu, bv, bp, tests, done
+
+
+@wp.func
+def grid_walk_begin(lo: wp.vec3, cs: wp.vec3, ics: wp.vec3, res: wp.vec3i, ray: Ray, tmin: float, tmax: float,
+                    stride: wp.vec3i, max_steps: int):
+    """The start of a conservative walk over a regular grid (origin lo, cell size cs, res cells):
+    (0, walk) when the fat ray misses the grid box in [tmin, tmax], (1, walk) when the walk would be
+    too wide (sweep_too_wide: test all_triangles instead), (2, walk) with the walk from where the
+    cube enters the grid box."""
+    ghi = wp.vec3(grid_plane(lo[0], cs[0], res[0]), grid_plane(lo[1], cs[1], res[1]), grid_plane(lo[2], cs[2], res[2]))
+    rho = fat_radius(ray.o, lo, ghi)
+    fat = wp.vec3(rho, rho, rho)
+    span = ray_box(ray, lo - fat, ghi + fat, tmin, tmax)
+    w = FatWalk()
+    if not (span[0] <= span[1]):
+        return 0, w
+    if sweep_too_wide(rho, ics, res, float(res[0]) * float(res[1]) * float(res[2])):
+        return 1, w
+    return 2, fat_walk_start(lo, cs, ics, res, ray, rho, span[0], stride, max_steps)

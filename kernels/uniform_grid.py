@@ -14,9 +14,9 @@ the search (design note 3.2).
 
 import warp as wp
 
-from .geometry import (Hit, Ray, Triangles, direction_scale, empty_hit, grid_box, grid_plane, intersect_triangle,
-                       make_ray, ray_box, ray_valid, triangle_box_overlap)
-from .grid import all_triangles, fat_radius, fat_walk_next, fat_walk_start, sweep_too_wide, tri_cells
+from .geometry import (Hit, Ray, Triangles, direction_scale, empty_hit, grid_plane, intersect_triangle, make_ray,
+                       ray_box, ray_valid)
+from .grid import all_triangles, fat_radius, fat_walk_next, fat_walk_start, sweep_too_wide
 
 # direct-mapped mailbox: slot = prim & (MAILBOX_SIZE - 1); a power of two
 MAILBOX_SIZE = 8
@@ -38,63 +38,8 @@ class UniformGrid:
 
 
 # ---------------------------------------------------------------- build kernels
-@wp.kernel
-def count_refs(
-    verts: wp.array(dtype=wp.vec3),
-    lo: wp.vec3,
-    size: wp.vec3,
-    inv_size: wp.vec3,
-    res: wp.vec3i,
-    counts: wp.array(dtype=wp.int32),
-    total: wp.array(dtype=wp.int64),
-):
-    """counts[i] = number of cells triangle i overlaps (exact test, so emit writes no dead refs)."""
-    i = wp.tid()
-    v0 = verts[3 * i]
-    v1 = verts[3 * i + 1]
-    v2 = verts[3 * i + 2]
-    a, b = tri_cells(verts, i, lo, inv_size, res)
-    n = int(0)
-    for z in range(a[2], b[2] + 1):
-        for y in range(a[1], b[1] + 1):
-            for x in range(a[0], b[0] + 1):
-                bmin, bmax = grid_box(lo, size, wp.vec3i(x, y, z), wp.vec3i(x + 1, y + 1, z + 1))
-                if triangle_box_overlap(v0, v1, v2, bmin, bmax):
-                    n += 1
-    counts[i] = n
-    # 64-bit total: the int32 scan must not have wrapped (checked on the host)
-    wp.atomic_add(total, 0, wp.int64(n))
-
-
-@wp.kernel
-def emit_refs(
-    verts: wp.array(dtype=wp.vec3),
-    lo: wp.vec3,
-    size: wp.vec3,
-    inv_size: wp.vec3,
-    res: wp.vec3i,
-    offsets: wp.array(dtype=wp.int32),
-    keys: wp.array(dtype=wp.int32),
-    values: wp.array(dtype=wp.int32),
-):
-    """Writes (cell, prim) for every exact overlap at the triangle's scanned offset; the cell loop
-    order equals count_refs', so exactly counts[i] pairs are written."""
-    i = wp.tid()
-    v0 = verts[3 * i]
-    v1 = verts[3 * i + 1]
-    v2 = verts[3 * i + 2]
-    a, b = tri_cells(verts, i, lo, inv_size, res)
-    k = offsets[i]
-    for z in range(a[2], b[2] + 1):
-        for y in range(a[1], b[1] + 1):
-            for x in range(a[0], b[0] + 1):
-                bmin, bmax = grid_box(lo, size, wp.vec3i(x, y, z), wp.vec3i(x + 1, y + 1, z + 1))
-                if triangle_box_overlap(v0, v1, v2, bmin, bmax):
-                    keys[k] = (z * res[1] + y) * res[0] + x
-                    values[k] = i
-                    k += 1
-
-
+# count_refs / emit_refs (exact cell overlaps per triangle, (cell, prim) pairs) live in grid.py: the
+# hashed grid emits the same pairs
 @wp.kernel
 def ranges_from_offsets(offsets: wp.array(dtype=int), ranges: wp.array(dtype=wp.vec2i)):
     """ranges[c] = cell c's [begin, end) from the CSR offsets of the sorted keys (grid.sorted_key_offsets);

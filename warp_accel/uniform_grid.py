@@ -98,7 +98,7 @@ class UniformGridAccel(Accel):
 
         counts = wp.zeros(n + 1, dtype=wp.int32, device=dev)  # last entry 0: the scan's end is the total
         total = wp.zeros(1, dtype=wp.int64, device=dev)
-        timed("count", lambda: wp.launch(K.count_refs, n, [verts, lo, size, inv_size, resv, counts, total], device=dev))
+        timed("count", lambda: wp.launch(G.count_refs, n, [verts, lo, size, inv_size, resv, counts, total], device=dev))
         offsets = wp.empty(n + 1, dtype=wp.int32, device=dev)
         timed("scan", lambda: wp.utils.array_scan(counts, offsets, inclusive=False))
         refs_n = int(total.numpy()[0])
@@ -113,7 +113,7 @@ class UniformGridAccel(Accel):
         cap = 2 * max(refs_n, 1)
         keys = wp.empty(cap, dtype=wp.int32, device=dev)
         values = wp.empty(cap, dtype=wp.int32, device=dev)
-        timed("emit", lambda: wp.launch(K.emit_refs, n, [verts, lo, size, inv_size, resv, offsets, keys, values], device=dev))
+        timed("emit", lambda: wp.launch(G.emit_refs, n, [verts, lo, size, inv_size, resv, offsets, keys, values], device=dev))
         end_bit = max(1, int(cells - 1).bit_length())
         if refs_n > 0:
             timed("sort", lambda: wp.utils.radix_sort_pairs(keys, values, refs_n, 0, end_bit))

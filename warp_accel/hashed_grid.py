@@ -71,8 +71,8 @@ class HashedGridAccel(Accel):
     def _modules(self):
         return [G, K]
 
-    def _budget(self, need, what):
-        check_budget("hashed_grid", need, self.param("max_memory_bytes"), what, lower="density")
+    def _budget(self, need, what, lower="density"):
+        check_budget("hashed_grid", need, self.param("max_memory_bytes"), what, lower=lower)
 
     def _build(self):
         dev = self.device
@@ -133,7 +133,8 @@ class HashedGridAccel(Accel):
         bits = table_bits(m, float(self.param("load_factor")))
         slots = check_size("hashed_grid", "hash slots", 1 << bits, "density or raise load_factor", 1 << MAX_BITS)
         self._budget(ref_bytes + m * (ENTRY_BYTES + BUILD_BYTES_PER_CELL) + (slots + 1) * SLOT_BYTES,
-                     f"density={dens}: {r} references, {m} stored cells in {slots} slots")
+                     f"density={dens}: {r} references, {m} stored cells in {slots} slots",
+                     lower="density or raise load_factor")
         hash_id = HASHES[self.param("hash")]
 
         # the cells' slots, the cells sorted by slot (stable: keys ascending within a bucket), the buckets

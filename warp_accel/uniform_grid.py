@@ -1,6 +1,5 @@
 """uniform_grid: one regular grid over the scene box, traversed by 3D-DDA (lecture: "Regular 3D Grids")."""
 
-import time
 
 import numpy as np
 import warp as wp
@@ -77,9 +76,8 @@ class UniformGridAccel(Accel):
         dev = self.device
         n = self.scene.num_triangles
         verts = self.scene.tri_verts_array(dev)  # (v0, v1, v2) whatever the triangle test's layout
-        t0 = time.perf_counter()
-        self._geometry(verts)
-        passes = {"geometry": time.perf_counter() - t0}
+        with self.timed_pass("geometry"):
+            self._geometry(verts)
         res = self._res
         cells = int(np.prod(res))
         lo = wp.vec3(*self._lo.tolist())
@@ -88,17 +86,14 @@ class UniformGridAccel(Accel):
         resv = wp.vec3i(*[int(r) for r in res])
 
         def timed(name, fn):
-            t = time.perf_counter()
-            out = fn()
-            wp.synchronize_device(dev)
-            passes[name] = time.perf_counter() - t
-            return out
+            with self.timed_pass(name):
+                return fn()
 
         tris = timed("triangles", self.triangles)
 
         counts = wp.zeros(n + 1, dtype=wp.int32, device=dev)  # last entry 0: the scan's end is the total
         total = wp.zeros(1, dtype=wp.int64, device=dev)
-        timed("count", lambda: wp.launch(K.count_refs, n, [verts, lo, size, inv_size, resv, counts, total], device=dev))
+        timed("count", lambda: wp.launch(G.count_refs, n, [verts, lo, size, inv_size, resv, counts, total], device=dev))
         offsets = wp.empty(n + 1, dtype=wp.int32, device=dev)
         timed("scan", lambda: wp.utils.array_scan(counts, offsets, inclusive=False))
         refs_n = int(total.numpy()[0])
@@ -113,7 +108,7 @@ class UniformGridAccel(Accel):
         cap = 2 * max(refs_n, 1)
         keys = wp.empty(cap, dtype=wp.int32, device=dev)
         values = wp.empty(cap, dtype=wp.int32, device=dev)
-        timed("emit", lambda: wp.launch(K.emit_refs, n, [verts, lo, size, inv_size, resv, offsets, keys, values], device=dev))
+        timed("emit", lambda: wp.launch(G.emit_refs, n, [verts, lo, size, inv_size, resv, offsets, keys, values], device=dev))
         end_bit = max(1, int(cells - 1).bit_length())
         if refs_n > 0:
             timed("sort", lambda: wp.utils.radix_sort_pairs(keys, values, refs_n, 0, end_bit))
@@ -151,5 +146,4 @@ class UniformGridAccel(Accel):
             mailbox=bool(self.param("mailbox")),
             grid_lo=tuple(float(x) for x in self._lo),
             cell_size=tuple(float(x) for x in self._size),
-            pass_seconds=passes,
         )

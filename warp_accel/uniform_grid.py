@@ -22,6 +22,56 @@ TRI_BYTES = 36
 SORT_BYTES_PER_REF = 16
 
 
+def build_cells(verts, n, lo, size, inv_size, resv, cells, timed, check_refs):
+    """The cells of one uniform grid (origin lo, cell size size, resv cells) over the n triangles of
+    verts ((v0, v1, v2) layout): count exact overlaps -> scan -> emit (cell, prim) -> radix sort by
+    cell -> ranges (grid.sorted_key_offsets). ``timed(name, fn)`` runs and times a pass;
+    ``check_refs(refs_n)`` raises before the references are allocated. Returns (ranges, refs, refs_n);
+    refs hold indices into verts' triangles."""
+    dev = verts.device
+    counts = wp.zeros(n + 1, dtype=wp.int32, device=dev)  # last entry 0: the scan's end is the total
+    total = wp.zeros(1, dtype=wp.int64, device=dev)
+    timed("count", lambda: wp.launch(K.count_refs, n, [verts, lo, size, inv_size, resv, counts, total], device=dev))
+    offsets = wp.empty(n + 1, dtype=wp.int32, device=dev)
+    timed("scan", lambda: wp.utils.array_scan(counts, offsets, inclusive=False))
+    refs_n = int(total.numpy()[0])
+    check_refs(refs_n)
+
+    cap = 2 * max(refs_n, 1)
+    keys = wp.empty(cap, dtype=wp.int32, device=dev)
+    values = wp.empty(cap, dtype=wp.int32, device=dev)
+    timed("emit", lambda: wp.launch(K.emit_refs, n, [verts, lo, size, inv_size, resv, offsets, keys, values], device=dev))
+    end_bit = max(1, int(cells - 1).bit_length())
+    if refs_n > 0:
+        timed("sort", lambda: wp.utils.radix_sort_pairs(keys, values, refs_n, 0, end_bit))
+    offs = wp.empty(cells + 1, dtype=int, device=dev)
+    ranges = wp.empty(cells, dtype=wp.vec2i, device=dev)
+
+    def cell_ranges():
+        wp.launch(G.sorted_key_offsets, refs_n + 1, [keys, refs_n, cells, offs], device=dev)
+        wp.launch(K.ranges_from_offsets, cells, [offs, ranges], device=dev)
+
+    timed("ranges", cell_ranges)
+    refs = wp.empty(max(refs_n, 1), dtype=wp.int32, device=dev)
+    timed("refs", lambda: wp.copy(refs, values, count=refs_n) if refs_n else None)
+    return ranges, refs, refs_n
+
+
+def grid_handle(tris, ranges, refs, lo, size, inv_size, resv, mailbox) -> K.UniformGrid:
+    """The traversal's handle of one grid built by build_cells."""
+    g = K.UniformGrid()
+    g.tris = tris
+    g.ranges = ranges
+    g.refs = refs
+    g.lo = lo
+    g.cell_size = size
+    g.inv_cell_size = inv_size
+    g.res = resv
+    g.max_steps = int(resv[0]) + int(resv[1]) + int(resv[2]) + 1
+    g.mailbox = 1 if mailbox else 0
+    return g
+
+
 @register("uniform_grid")
 class UniformGridAccel(Accel):
     handle_type = K.UniformGrid
@@ -96,52 +146,19 @@ class UniformGridAccel(Accel):
 
         tris = timed("triangles", self.triangles)
 
-        counts = wp.zeros(n + 1, dtype=wp.int32, device=dev)  # last entry 0: the scan's end is the total
-        total = wp.zeros(1, dtype=wp.int64, device=dev)
-        timed("count", lambda: wp.launch(K.count_refs, n, [verts, lo, size, inv_size, resv, counts, total], device=dev))
-        offsets = wp.empty(n + 1, dtype=wp.int32, device=dev)
-        timed("scan", lambda: wp.utils.array_scan(counts, offsets, inclusive=False))
-        refs_n = int(total.numpy()[0])
+        def check_refs(refs_n):
+            mem = self.param("max_memory_bytes")
+            need = cells * (CELL_BYTES + CELL_BUILD_BYTES) + refs_n * REF_BYTES + n * TRI_BYTES
+            # the radix sort runs on 2 * refs int32 keys
+            check_size("uniform_grid", "references (x2 for the sort)", 2 * refs_n, "density")
+            check_budget("uniform_grid", need + refs_n * SORT_BYTES_PER_REF, mem,
+                         f"density={self.param('density')}: {refs_n} references and their sort", lower="density")
 
-        mem = self.param("max_memory_bytes")
-        need = cells * (CELL_BYTES + CELL_BUILD_BYTES) + refs_n * REF_BYTES + n * TRI_BYTES
-        # the radix sort runs on 2 * refs int32 keys
-        check_size("uniform_grid", "references (x2 for the sort)", 2 * refs_n, "density")
-        check_budget("uniform_grid", need + refs_n * SORT_BYTES_PER_REF, mem,
-                     f"density={self.param('density')}: {refs_n} references and their sort", lower="density")
-
-        cap = 2 * max(refs_n, 1)
-        keys = wp.empty(cap, dtype=wp.int32, device=dev)
-        values = wp.empty(cap, dtype=wp.int32, device=dev)
-        timed("emit", lambda: wp.launch(K.emit_refs, n, [verts, lo, size, inv_size, resv, offsets, keys, values], device=dev))
-        end_bit = max(1, int(cells - 1).bit_length())
-        if refs_n > 0:
-            timed("sort", lambda: wp.utils.radix_sort_pairs(keys, values, refs_n, 0, end_bit))
-        offs = wp.empty(cells + 1, dtype=int, device=dev)
-        ranges = wp.empty(cells, dtype=wp.vec2i, device=dev)
-
-        def cell_ranges():
-            wp.launch(G.sorted_key_offsets, refs_n + 1, [keys, refs_n, cells, offs], device=dev)
-            wp.launch(K.ranges_from_offsets, cells, [offs, ranges], device=dev)
-
-        timed("ranges", cell_ranges)
-        refs = wp.empty(max(refs_n, 1), dtype=wp.int32, device=dev)
-        timed("refs", lambda: wp.copy(refs, values, count=refs_n) if refs_n else None)
-        del keys, values, counts, offsets, total, offs
+        ranges, refs, refs_n = build_cells(verts, n, lo, size, inv_size, resv, cells, timed, check_refs)
 
         self.arrays["ranges"] = ranges
         self.arrays["refs"] = refs
-        g = K.UniformGrid()
-        g.tris = tris
-        g.ranges = ranges
-        g.refs = refs
-        g.lo = lo
-        g.cell_size = size
-        g.inv_cell_size = inv_size
-        g.res = resv
-        g.max_steps = int(res.sum()) + 1
-        g.mailbox = 1 if self.param("mailbox") else 0
-        self.handle = g
+        self.handle = grid_handle(tris, ranges, refs, lo, size, inv_size, resv, self.param("mailbox"))
         self.stats.update(
             density=float(self.param("density")),
             resolution=tuple(int(r) for r in res),

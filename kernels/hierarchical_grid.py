@@ -12,7 +12,8 @@ MAX_LAYERS contiguous groups of the least total cost; a group without triangles 
 Cost model (per random ray through the scene box, in units of one cell step; Crofton: a random line
 through the scene box meets a convex box B with probability S(B) / S(scene)): a layer over box B
 (padded like every grid box, grid.padded_box) with res = grid.cleary_resolution(ext, density * n)
-costs C_SETUP * S(B) / S + (C_STEP * cells + C_TEST * refs) * S(cell) / S, refs estimated per bin as
+costs C_BOX + C_SETUP * S(B) / S + (C_STEP * cells + C_TEST * refs) * S(cell) / S (C_BOX: every ray
+calls every layer and tests its box, so a layer must save more than that), refs estimated per bin as
 count * min((1 + s_b / h)^2, cells) (a triangle of size s crosses about (1 + s / h)^2 cells of size
 h), s_b the bin's middle size and h the cell size over the layer's non-flat axes.
 
@@ -37,7 +38,11 @@ MAX_LAYERS_C = wp.constant(MAX_LAYERS)
 # cost model weights, in units of one cell step of the walk
 C_STEP = wp.constant(1.0)
 C_TEST = wp.constant(1.0)  # a triangle test (watertight or fast) costs about a fat-walk step
-C_SETUP = wp.constant(4.0)  # ray-box, fat radius and walk start of a layer the ray enters
+# a layer the ray enters: the layer call, ray-box, fat radius, walk start (each axis: divisions,
+# floors, plane times), about as much as 8 steps
+C_SETUP = wp.constant(8.0)
+# every layer, whether the ray enters its box or not: the call and the ray-box test of its box
+C_BOX = wp.constant(2.0)
 
 
 @wp.struct
@@ -143,7 +148,7 @@ def layer_cost(counts: wp.array(dtype=int), boxes: wp.array(dtype=float), i: int
     for b in range(i, j + 1):
         g = 1.0 + bin_size(b) / hbar
         refs += float(counts[b]) * wp.min(g * g, cells)
-    return (C_SETUP * surface(ext) + (C_STEP * cells + C_TEST * refs) * surface(h)) / scene_surface
+    return C_BOX + (C_SETUP * surface(ext) + (C_STEP * cells + C_TEST * refs) * surface(h)) / scene_surface
 
 
 @wp.kernel
@@ -261,18 +266,26 @@ def add_layer(best: Hit, h: Hit) -> Hit:
 
 
 @wp.func
+def layer_at(g: HierarchicalGrid, k: int) -> UniformGrid:
+    if k == 0:
+        return g.l0
+    if k == 1:
+        return g.l1
+    return g.l2
+
+
+@wp.func
 def hierarchical_grid_query(g: HierarchicalGrid, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
     """Every layer's walk, finest first, each clipped to the best t so far (a layer's query accepts
-    tmin <= t < tmax); any-hit stops at the first layer that hits."""
+    tmin <= t < tmax); any-hit stops at the first layer that hits. One call site of the layer query
+    in a loop: three would compile it three times where the compiler inlines it."""
     best = empty_hit()
     if not ray_valid(ray) or not (tmin <= tmax):
         return best
-    if g.layers > 0:
-        best = add_layer(best, uniform_grid_query(g.l0, ray, tmin, tmax, any_hit))
-    if g.layers > 1 and (any_hit == 0 or best.prim < 0):
-        best = add_layer(best, uniform_grid_query(g.l1, ray, tmin, wp.min(tmax, best.t), any_hit))
-    if g.layers > 2 and (any_hit == 0 or best.prim < 0):
-        best = add_layer(best, uniform_grid_query(g.l2, ray, tmin, wp.min(tmax, best.t), any_hit))
+    for k in range(g.layers):
+        if any_hit != 0 and best.prim >= 0:
+            break
+        best = add_layer(best, uniform_grid_query(layer_at(g, k), ray, tmin, wp.min(tmax, best.t), any_hit))
     return best
 
 

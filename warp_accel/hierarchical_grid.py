@@ -43,10 +43,10 @@ class HierarchicalGridAccel(Accel):
 
     @classmethod
     def variants(cls):
-        """What changes which code runs: the number of layers walked (the cost model's choice, one,
-        three) and the layers' mailbox."""
-        return [("default", {}), ("one layer", {"layers": 1}), ("three layers", {"layers": 3}),
-                ("mailbox=off", {"mailbox": False})]
+        """What changes which code runs: several layers walked (the cost model often picks one on small
+        scenes, so three are forced) and the layers' mailbox (off in the same variant: the walk
+        without it is uniform_grid's, tested there too)."""
+        return [("default", {}), ("three layers, mailbox=off", {"layers": 3, "mailbox": False})]
 
     def planes(self, max_per_axis: int = 64):
         """Every layer's cell planes as the traversal computes them (geometry.grid_plane in float32),

@@ -14,9 +14,10 @@ the search (design note 3.2).
 
 import warp as wp
 
-from .geometry import (Hit, Ray, Triangles, direction_scale, empty_hit, grid_box, grid_plane, intersect_triangle,
+from .geometry import (INF, Hit, Ray, Triangles, direction_scale, empty_hit, grid_box, grid_plane, intersect_triangle,
                        make_ray, ray_box, ray_valid, triangle_box_overlap)
-from .grid import all_triangles, fat_radius, fat_walk_next, fat_walk_start, sweep_too_wide, tri_cells
+from .distance_field import jump_time, walk_next_or_jump
+from .grid import all_triangles, fat_radius, fat_walk_start, sweep_too_wide, tri_cells
 
 # direct-mapped mailbox: slot = prim & (MAILBOX_SIZE - 1); a power of two
 MAILBOX_SIZE = 8
@@ -33,8 +34,10 @@ class UniformGrid:
     cell_size: wp.vec3
     inv_cell_size: wp.vec3
     res: wp.vec3i
-    max_steps: int  # loop bound: a DDA walk visits at most res.x + res.y + res.z - 2 cells
+    max_steps: int  # loop bound: a DDA walk visits at most res.x + res.y + res.z - 2 cells (+ the jumps)
     mailbox: int
+    dist: wp.array(dtype=wp.uint8)  # per cell its clearance (distance_field.py); empty when off
+    use_dist: int
 
 
 # ---------------------------------------------------------------- build kernels
@@ -113,7 +116,8 @@ def ranges_from_offsets(offsets: wp.array(dtype=int), ranges: wp.array(dtype=wp.
 def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
     """Conservative 3D-DDA (grid.FatWalk): every cell that the cube of half-size rho swept along the
     ray touches is visited once, in the order its leading face reaches them; the walk stops once the
-    next entry time is >= the best t."""
+    next entry time is >= the best t. With the distance field an empty cell of clearance >= 2 makes
+    the walk jump over the empty cube around it (distance_field.py)."""
     best = empty_hit()
     if not ray_valid(ray) or not (tmin <= tmax):
         return best
@@ -132,6 +136,7 @@ def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_h
         return all_triangles(g.tris, ray, tmin, tmax, any_hit)
     w = fat_walk_start(lo, cs, g.inv_cell_size, g.res, ray, rho, span[0], wp.vec3i(1, rx, rx * ry), g.max_steps)
 
+    use_dist = g.use_dist
     best_t = tmax
     best_p = int(-1)
     best_u = float(0.0)
@@ -170,7 +175,10 @@ def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_h
                     break
         if hit_any:
             break
-        w, go = fat_walk_next(w, best_t)
+        tj = -INF
+        if use_dist != 0 and r[0] == r[1]:
+            tj = jump_time(g.dist, w, ray, rho)
+        w, go = walk_next_or_jump(w, best_t, tj, span[1], lo, cs, g.inv_cell_size, g.res, ray, rho)
 
     if w.steps >= w.max_steps:
         best.capped = 1  # the walk's guard (never expected): say so, see geometry.Hit.capped

@@ -5,6 +5,7 @@ import time
 import numpy as np
 import warp as wp
 
+from .kernels import distance_field as D
 from .kernels import grid as G
 from .kernels import uniform_grid as K
 
@@ -20,6 +21,10 @@ REF_BYTES = 4
 TRI_BYTES = 36
 # the radix sort holds keys + values at twice the count while it runs
 SORT_BYTES_PER_REF = 16
+# distance field: one uint8 clearance per cell; while building, the int32 summed-area table of the
+# occupancy over the (res + 1)^3 lattice
+DIST_BYTES = 1
+SAT_BYTES = 4
 
 
 @register("uniform_grid")
@@ -40,12 +45,15 @@ class UniformGridAccel(Accel):
                                       "before allocating", "bytes"),
             # 1-3% faster on the teapot and sponza
             "mailbox": Param(True, "per-ray direct-mapped cache of tested triangles", "bool"),
+            "distance_field": Param(False, "per empty cell its Chebyshev clearance to the nearest non-empty cell "
+                                    "(uint8); the walk jumps over the empty cube it guarantees (Cohen & Sheffer "
+                                    "1994)", "bool"),
         }
 
     @classmethod
     def variants(cls):
-        """Every option that changes which traversal code runs: the per-ray mailbox."""
-        return [("default", {}), ("mailbox=off", {"mailbox": False})]
+        """Every option that changes which traversal code runs: the per-ray mailbox, the distance field."""
+        return [("default", {}), ("mailbox=off", {"mailbox": False}), ("distance_field", {"distance_field": True})]
 
     def planes(self, max_per_axis: int = 64):
         """Cell planes per axis as the traversal computes them (geometry.grid_plane in float32:
@@ -64,14 +72,50 @@ class UniformGridAccel(Accel):
         cells = check_size("uniform_grid", f"cells {tuple(int(r) for r in res)}", int(np.prod(res)),
                            "density or max_resolution")
         least = cells * (CELL_BYTES + CELL_BUILD_BYTES) + n * (TRI_BYTES + REF_BYTES + SORT_BYTES_PER_REF)
-        check_budget("uniform_grid", least, mem, f"density={dens}: {cells} cells ({tuple(int(r) for r in res)})",
+        if self.param("distance_field"):
+            least = max(least, cells * CELL_BYTES + n * (TRI_BYTES + REF_BYTES) + self._field_bytes(res))
+        field = " with distance_field" if self.param("distance_field") else ""
+        check_budget("uniform_grid", least, mem, f"density={dens}: {cells} cells ({tuple(int(r) for r in res)}){field}",
                      lower="density")
         self._lo = lo
         self._res = res
         self._size, self._inv_size = cell_sizes(lo, hi, res)
 
+    @staticmethod
+    def _field_bytes(res):
+        """Bytes the distance field build holds: the field and the summed-area table (int32-checked)."""
+        lattice = check_size("uniform_grid", "distance field lattice points", int(np.prod(np.asarray(res) + 1)),
+                             "density or max_resolution")
+        return int(np.prod(res)) * DIST_BYTES + lattice * SAT_BYTES
+
+    def _distance_field(self, ranges, refs_n, timed):
+        """The clearance per cell (kernels/distance_field.py), after the budget check: structure arrays
+        plus the field and its summed-area table."""
+        dev = self.device
+        res = self._res
+        cells = int(np.prod(res))
+        n = self.scene.num_triangles
+        need = cells * CELL_BYTES + refs_n * REF_BYTES + n * TRI_BYTES + self._field_bytes(res)
+        check_budget("uniform_grid", need, self.param("max_memory_bytes"),
+                     f"distance_field: {cells} cells ({tuple(int(r) for r in res)}) and their summed-area table",
+                     lower="density")
+        resv = wp.vec3i(*[int(r) for r in res])
+        dims = [int(r) + 1 for r in res]
+        sat = wp.zeros(dims[0] * dims[1] * dims[2], dtype=wp.int32, device=dev)
+        dist = wp.empty(cells, dtype=wp.uint8, device=dev)
+
+        def table():
+            wp.launch(D.occupancy, cells, [ranges, resv, sat], device=dev)
+            for axis in range(3):
+                wp.launch(D.prefix_lines, (dims[0] * dims[1] * dims[2]) // dims[axis],
+                          [sat, wp.vec3i(*dims), axis], device=dev)
+
+        timed("field_table", table)
+        timed("field", lambda: wp.launch(D.clearance, cells, [ranges, sat, resv, dist], device=dev))
+        return dist
+
     def _modules(self):
-        return [G, K]
+        return [G, K, D]
 
     def _build(self):
         dev = self.device
@@ -128,6 +172,12 @@ class UniformGridAccel(Accel):
         refs = wp.empty(max(refs_n, 1), dtype=wp.int32, device=dev)
         timed("refs", lambda: wp.copy(refs, values, count=refs_n) if refs_n else None)
         del keys, values, counts, offsets, total, offs
+        use_dist = bool(self.param("distance_field"))
+        if use_dist:
+            dist = self._distance_field(ranges, refs_n, timed)
+            self.arrays["distance_field"] = dist
+        else:
+            dist = wp.empty(0, dtype=wp.uint8, device=dev)
 
         self.arrays["ranges"] = ranges
         self.arrays["refs"] = refs
@@ -140,7 +190,11 @@ class UniformGridAccel(Accel):
         g.inv_cell_size = inv_size
         g.res = resv
         g.max_steps = int(res.sum()) + 1
+        if use_dist:
+            g.max_steps *= 2  # jumps count steps too (kernels/distance_field.walk_next_or_jump)
         g.mailbox = 1 if self.param("mailbox") else 0
+        g.dist = dist
+        g.use_dist = 1 if use_dist else 0
         self.handle = g
         self.stats.update(
             density=float(self.param("density")),
@@ -149,6 +203,7 @@ class UniformGridAccel(Accel):
             references=refs_n,
             refs_per_triangle=refs_n / max(n, 1),
             mailbox=bool(self.param("mailbox")),
+            distance_field=use_dist,
             grid_lo=tuple(float(x) for x in self._lo),
             cell_size=tuple(float(x) for x in self._size),
             pass_seconds=passes,

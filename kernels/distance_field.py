@@ -9,15 +9,16 @@ point, a temporary): d >= r iff the (2r - 1)-cube around c holds no non-empty ce
 so each cell finds d by a galloping then binary search over r (O(log d) box counts; no per-line
 sequential transform, no sweep count to cap).
 
-Jump: in an empty cell e with clearance c >= 2, every cell of the cube B = [e - (c - 1), e + (c - 1)]
-is empty. The conservative walk (grid.FatWalk) visits the cells that a cube of half-size rho around
-the ray touches; while the ray stays inside B shrunk by 2 rho (rho for the walk's cube, rho again for
-the rounding of the exit time, which is a few ulps of the same magnitude M that rho is 2^-19 of), the
-walk would visit only cells of B: nothing to test. So the walk restarts (grid.fat_walk_start, the
-same start as at the grid entry) where the ray leaves the shrunk B. The restart block is every cell
-the cube touches there, so a non-empty cell the fat cube reaches right after B is visited as before.
-Cells of the current block not visited yet are touched by the cube at the current event time: inside
-B too (checked: the ray at that time must be inside the shrunk B)."""
+Jump: in an empty cell e with clearance c >= MIN_JUMP (any c >= 2 would be correct), every cell of
+the cube B = [e - (c - 1), e + (c - 1)] is empty. The conservative walk (grid.FatWalk) visits the
+cells that a cube of half-size rho around the ray touches; while the ray stays inside B shrunk by
+2 rho (rho for the walk's cube, rho again for the rounding of the exit time, a few ulps of the same
+magnitude M that rho is 2^-19 of), the walk would visit only cells of B: nothing to test. So the walk
+restarts (grid.fat_walk_start, the same start as at the grid entry) where the ray leaves the shrunk
+B. The restart block is every cell the cube touches there, so a non-empty cell the fat cube reaches
+right after B is visited as before. Cells of the current block not visited yet are touched by the
+cube at the current event time: inside B too (checked: the ray at that time must be inside the
+shrunk B)."""
 
 import warp as wp
 
@@ -27,8 +28,10 @@ from .geometry import INF, Ray, grid_plane
 from .grid import FatAxis, FatWalk, fat_walk_next, fat_walk_start
 
 DIST_CAP = wp.constant(255)  # uint8 saturation
-# the smallest clearance worth a jump: c = 1 is the cell itself (a plain DDA step)
-MIN_JUMP = wp.constant(2)
+# the smallest clearance a jump is taken from: c = 1 is the cell itself; a c = 2 jump saves one or two DDA
+# steps and costs a restart (fat_walk_start: three axes set up) of about as much, so 3 (single-thread A/B
+# on sponza under load: 2 visited fewer cells, the speed difference was inside the noise)
+MIN_JUMP = wp.constant(3)
 
 
 # ---------------------------------------------------------------- build: summed-area table, field

@@ -38,7 +38,7 @@ def brute_clearance(ranges, res):
     rx, ry, rz = (int(r) for r in res)
     occ = ranges[:, 0] != ranges[:, 1]
     z, y, x = np.meshgrid(np.arange(rz), np.arange(ry), np.arange(rx), indexing="ij")
-    idx = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    idx = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1).astype(np.int16)  # res <= 4096 here
     full = idx[occ]
     out = np.zeros(len(idx), np.int64)
     if len(full) == 0:

@@ -674,16 +674,16 @@ def refs_hit(tris: Triangles, refs: wp.array(dtype=wp.int32), j: int, e: int, ra
 def grid_walk_begin(lo: wp.vec3, cs: wp.vec3, ics: wp.vec3, res: wp.vec3i, ray: Ray, tmin: float, tmax: float,
                     stride: wp.vec3i, max_steps: int):
     """The start of a conservative walk over a regular grid (origin lo, cell size cs, res cells):
-    (0, walk) when the fat ray misses the grid box in [tmin, tmax], (1, walk) when the walk would be
-    too wide (sweep_too_wide: test all_triangles instead), (2, walk) with the walk from where the
-    cube enters the grid box."""
+    (state, walk, rho, t_exit): state 0 when the fat ray misses the grid box in [tmin, tmax], 1 when the
+    walk would be too wide (sweep_too_wide: test all_triangles instead), 2 with the walk from where the
+    cube of half-size rho enters the grid box (t_exit: where it leaves)."""
     ghi = wp.vec3(grid_plane(lo[0], cs[0], res[0]), grid_plane(lo[1], cs[1], res[1]), grid_plane(lo[2], cs[2], res[2]))
     rho = fat_radius(ray.o, lo, ghi)
     fat = wp.vec3(rho, rho, rho)
     span = ray_box(ray, lo - fat, ghi + fat, tmin, tmax)
     w = FatWalk()
     if not (span[0] <= span[1]):
-        return 0, w
+        return 0, w, rho, span[1]
     if sweep_too_wide(rho, ics, res, float(res[0]) * float(res[1]) * float(res[2])):
-        return 1, w
-    return 2, fat_walk_start(lo, cs, ics, res, ray, rho, span[0], stride, max_steps)
+        return 1, w, rho, span[1]
+    return 2, fat_walk_start(lo, cs, ics, res, ray, rho, span[0], stride, max_steps), rho, span[1]

@@ -204,8 +204,8 @@ def hashed_grid_query(g: HashedGrid, ray: Ray, tmin: float, tmax: float, any_hit
     if not ray_valid(ray) or not (tmin <= tmax):
         return best
     rx = g.res[0]
-    state, w = grid_walk_begin(g.lo, g.cell_size, g.inv_cell_size, g.res, ray, tmin, tmax,
-                               wp.vec3i(1, rx, rx * g.res[1]), g.max_steps)
+    state, w, rho, t_exit = grid_walk_begin(g.lo, g.cell_size, g.inv_cell_size, g.res, ray, tmin, tmax,
+                                            wp.vec3i(1, rx, rx * g.res[1]), g.max_steps)
     if state == 0:
         return best
     if state == 1:

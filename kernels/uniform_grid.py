@@ -14,8 +14,9 @@ the search (design note 3.2).
 
 import warp as wp
 
-from .geometry import Hit, Ray, Triangles, direction_scale, empty_hit, intersect_triangle, make_ray, ray_valid
-from .grid import all_triangles, fat_walk_next, grid_walk_begin, walk_result
+from .geometry import INF, Hit, Ray, Triangles, direction_scale, empty_hit, intersect_triangle, make_ray, ray_valid
+from .distance_field import jump_time, walk_next_or_jump
+from .grid import all_triangles, grid_walk_begin, walk_result
 
 # direct-mapped mailbox: slot = prim & (MAILBOX_SIZE - 1); a power of two
 MAILBOX_SIZE = 8
@@ -32,8 +33,10 @@ class UniformGrid:
     cell_size: wp.vec3
     inv_cell_size: wp.vec3
     res: wp.vec3i
-    max_steps: int  # loop bound: a DDA walk visits at most res.x + res.y + res.z - 2 cells
+    max_steps: int  # loop bound: a DDA walk visits at most res.x + res.y + res.z - 2 cells (+ the jumps)
     mailbox: int
+    dist: wp.array(dtype=wp.uint8)  # per cell its clearance (distance_field.py); empty when off
+    use_dist: int
 
 
 # ---------------------------------------------------------------- build kernels
@@ -57,18 +60,20 @@ def ranges_from_offsets(offsets: wp.array(dtype=int), ranges: wp.array(dtype=wp.
 def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
     """Conservative 3D-DDA (grid.FatWalk): every cell that the cube of half-size rho swept along the
     ray touches is visited once, in the order its leading face reaches them; the walk stops once the
-    next entry time is >= the best t."""
+    next entry time is >= the best t. With the distance field an empty cell of clearance >= 2 makes
+    the walk jump over the empty cube around it (distance_field.py)."""
     best = empty_hit()
     if not ray_valid(ray) or not (tmin <= tmax):
         return best
     rx = g.res[0]
-    state, w = grid_walk_begin(g.lo, g.cell_size, g.inv_cell_size, g.res, ray, tmin, tmax,
-                               wp.vec3i(1, rx, rx * g.res[1]), g.max_steps)
+    state, w, rho, t_exit = grid_walk_begin(g.lo, g.cell_size, g.inv_cell_size, g.res, ray, tmin, tmax,
+                                            wp.vec3i(1, rx, rx * g.res[1]), g.max_steps)
     if state == 0:
         return best
     if state == 1:
         return all_triangles(g.tris, ray, tmin, tmax, any_hit)
 
+    use_dist = g.use_dist
     best_t = tmax
     best_p = int(-1)
     best_u = float(0.0)
@@ -107,7 +112,10 @@ def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_h
                     break
         if hit_any:
             break
-        w, go = fat_walk_next(w, best_t)
+        tj = -INF
+        if use_dist != 0 and r[0] == r[1]:
+            tj = jump_time(g.dist, w, ray, rho)
+        w, go = walk_next_or_jump(w, best_t, tj, t_exit, g.lo, g.cell_size, g.inv_cell_size, g.res, ray, rho)
 
     # the walk's guard (never expected) reached: say so
     return walk_result(best_t, best_u, best_v, best_p, cost, tests, wp.where(w.steps >= w.max_steps, 1, 0))

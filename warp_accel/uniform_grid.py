@@ -4,6 +4,7 @@
 import numpy as np
 import warp as wp
 
+from .kernels import distance_field as D
 from .kernels import grid as G
 from .kernels import uniform_grid as K
 
@@ -19,6 +20,10 @@ REF_BYTES = 4
 TRI_BYTES = 36
 # the radix sort holds keys + values at twice the count while it runs
 SORT_BYTES_PER_REF = 16
+# distance field: one uint8 clearance per cell; while building, the int32 summed-area table of the
+# occupancy over the (res + 1)^3 lattice
+DIST_BYTES = 1
+SAT_BYTES = 4
 
 
 def build_cells(verts, n, lo, size, inv_size, resv, cells, timed, check_refs):
@@ -56,8 +61,8 @@ def build_cells(verts, n, lo, size, inv_size, resv, cells, timed, check_refs):
     return ranges, refs, refs_n
 
 
-def grid_handle(tris, ranges, refs, lo, size, inv_size, resv, mailbox) -> K.UniformGrid:
-    """The traversal's handle of one grid built by build_cells."""
+def grid_handle(tris, ranges, refs, lo, size, inv_size, resv, mailbox, dist=None) -> K.UniformGrid:
+    """The traversal's handle of one grid built by build_cells (dist: its distance field, or None)."""
     g = K.UniformGrid()
     g.tris = tris
     g.ranges = ranges
@@ -67,7 +72,11 @@ def grid_handle(tris, ranges, refs, lo, size, inv_size, resv, mailbox) -> K.Unif
     g.inv_cell_size = inv_size
     g.res = resv
     g.max_steps = int(resv[0]) + int(resv[1]) + int(resv[2]) + 1
+    if dist is not None:
+        g.max_steps *= 2  # jumps count steps too (kernels/distance_field.walk_next_or_jump)
     g.mailbox = 1 if mailbox else 0
+    g.dist = dist if dist is not None else wp.empty(0, dtype=wp.uint8, device=ranges.device)
+    g.use_dist = 0 if dist is None else 1
     return g
 
 
@@ -89,12 +98,15 @@ class UniformGridAccel(Accel):
                                       "before allocating", "bytes"),
             # 1-3% faster on the teapot and sponza
             "mailbox": Param(True, "per-ray direct-mapped cache of tested triangles", "bool"),
+            "distance_field": Param(False, "per empty cell its Chebyshev clearance to the nearest non-empty cell "
+                                    "(uint8); the walk jumps over the empty cube it guarantees (Cohen & Sheffer "
+                                    "1994)", "bool"),
         }
 
     @classmethod
     def variants(cls):
-        """Every option that changes which traversal code runs: the per-ray mailbox."""
-        return [("default", {}), ("mailbox=off", {"mailbox": False})]
+        """Every option that changes which traversal code runs: the per-ray mailbox, the distance field."""
+        return [("default", {}), ("mailbox=off", {"mailbox": False}), ("distance_field", {"distance_field": True})]
 
     def planes(self, max_per_axis: int = 64):
         """Cell planes per axis as the traversal computes them (geometry.grid_plane in float32:
@@ -113,14 +125,50 @@ class UniformGridAccel(Accel):
         cells = check_size("uniform_grid", f"cells {tuple(int(r) for r in res)}", int(np.prod(res)),
                            "density or max_resolution")
         least = cells * (CELL_BYTES + CELL_BUILD_BYTES) + n * (TRI_BYTES + REF_BYTES + SORT_BYTES_PER_REF)
-        check_budget("uniform_grid", least, mem, f"density={dens}: {cells} cells ({tuple(int(r) for r in res)})",
+        if self.param("distance_field"):
+            least = max(least, cells * CELL_BYTES + n * (TRI_BYTES + REF_BYTES) + self._field_bytes(res))
+        field = " with distance_field" if self.param("distance_field") else ""
+        check_budget("uniform_grid", least, mem, f"density={dens}: {cells} cells ({tuple(int(r) for r in res)}){field}",
                      lower="density")
         self._lo = lo
         self._res = res
         self._size, self._inv_size = cell_sizes(lo, hi, res)
 
+    @staticmethod
+    def _field_bytes(res):
+        """Bytes the distance field build holds: the field and the summed-area table (int32-checked)."""
+        lattice = check_size("uniform_grid", "distance field lattice points", int(np.prod(np.asarray(res) + 1)),
+                             "density or max_resolution")
+        return int(np.prod(res)) * DIST_BYTES + lattice * SAT_BYTES
+
+    def _distance_field(self, ranges, refs_n, timed):
+        """The clearance per cell (kernels/distance_field.py), after the budget check: structure arrays
+        plus the field and its summed-area table."""
+        dev = self.device
+        res = self._res
+        cells = int(np.prod(res))
+        n = self.scene.num_triangles
+        need = cells * CELL_BYTES + refs_n * REF_BYTES + n * TRI_BYTES + self._field_bytes(res)
+        check_budget("uniform_grid", need, self.param("max_memory_bytes"),
+                     f"distance_field: {cells} cells ({tuple(int(r) for r in res)}) and their summed-area table",
+                     lower="density")
+        resv = wp.vec3i(*[int(r) for r in res])
+        dims = [int(r) + 1 for r in res]
+        sat = wp.zeros(dims[0] * dims[1] * dims[2], dtype=wp.int32, device=dev)
+        dist = wp.empty(cells, dtype=wp.uint8, device=dev)
+
+        def table():
+            wp.launch(D.occupancy, cells, [ranges, resv, sat], device=dev)
+            for axis in range(3):
+                wp.launch(D.prefix_lines, (dims[0] * dims[1] * dims[2]) // dims[axis],
+                          [sat, wp.vec3i(*dims), axis], device=dev)
+
+        timed("field_table", table)
+        timed("field", lambda: wp.launch(D.clearance, cells, [ranges, sat, resv, dist], device=dev))
+        return dist
+
     def _modules(self):
-        return [G, K]
+        return [G, K, D]
 
     def _build(self):
         dev = self.device
@@ -150,10 +198,14 @@ class UniformGridAccel(Accel):
                          f"density={self.param('density')}: {refs_n} references and their sort", lower="density")
 
         ranges, refs, refs_n = build_cells(verts, n, lo, size, inv_size, resv, cells, timed, check_refs)
+        use_dist = bool(self.param("distance_field"))
+        dist = self._distance_field(ranges, refs_n, timed) if use_dist else None
+        if use_dist:
+            self.arrays["distance_field"] = dist
 
         self.arrays["ranges"] = ranges
         self.arrays["refs"] = refs
-        self.handle = grid_handle(tris, ranges, refs, lo, size, inv_size, resv, self.param("mailbox"))
+        self.handle = grid_handle(tris, ranges, refs, lo, size, inv_size, resv, self.param("mailbox"), dist)
         self.stats.update(
             density=float(self.param("density")),
             resolution=tuple(int(r) for r in res),
@@ -161,6 +213,7 @@ class UniformGridAccel(Accel):
             references=refs_n,
             refs_per_triangle=refs_n / max(n, 1),
             mailbox=bool(self.param("mailbox")),
+            distance_field=use_dist,
             grid_lo=tuple(float(x) for x in self._lo),
             cell_size=tuple(float(x) for x in self._size),
         )

@@ -17,7 +17,7 @@ from .instances import InstanceHits, Instances, build_instances  # noqa: E402
 from . import brute_force as _brute_force  # noqa: E402,F401
 from . import warp_mesh as _warp_mesh  # noqa: E402,F401
 
-for _name in ("uniform_grid", "two_level_grid", "irregular_grid", "bvh", "kdtree"):
+for _name in ("uniform_grid", "two_level_grid", "irregular_grid", "bvh", "kdtree", "octree"):
     try:
         __import__(f"{__name__}.{_name}")
     except ModuleNotFoundError as _e:  # a structure not written yet

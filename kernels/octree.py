@@ -46,7 +46,7 @@ wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
 from .geometry import INF, Hit, Ray, Triangles, direction_scale, empty_hit, grid_plane, make_ray, ray_valid, test_prim
 from .geometry import triangle_box_overlap
-from .grid import fat_radius
+from .grid import all_triangles, fat_radius
 from .kdtree import plane_recips
 from .uniform_grid import MAILBOX_MASK, mailbox_vec
 
@@ -68,6 +68,7 @@ class Octree:
     sizes: wp.array(dtype=float)  # node edge per depth: E * 2^-l
     lo: wp.vec3  # root cube's lower corner
     hi: wp.vec3  # ... and upper corner (plane(0, 1))
+    depth: int  # deepest level built
     max_steps: int
 
 
@@ -322,15 +323,17 @@ def node_words(
 
 
 # ---------------------------------------------------------------- traversal
-@wp.func
-def node_span(h: Octree, o: wp.vec3, inv: wp.vec3, pad: wp.vec3, depth: int, c: wp.vec3i, tmin: float, tmax: float):
-    """(tn, tf): the fat interval of node (depth, c) clipped to [tmin, tmax]."""
-    size = h.sizes[depth]
+@wp.func(inline=True)
+def node_span(sizes: wp.array(dtype=float), lo: wp.vec3, o: wp.vec3, inv: wp.vec3, pad: wp.vec3, depth: int,
+              c: wp.vec3i, tmin: float, tmax: float):
+    """(tn, tf): the fat interval of node (depth, c) clipped to [tmin, tmax]. (The arrays and vectors
+    come hoisted out of the handle: a struct argument is copied per call.)"""
+    size = sizes[depth]
     tn = tmin
     tf = tmax
     for a in range(3):
-        ta = (grid_plane(h.lo[a], size, c[a]) - o[a]) * inv[a]
-        tb = (grid_plane(h.lo[a], size, c[a] + 1) - o[a]) * inv[a]
+        ta = (grid_plane(lo[a], size, c[a]) - o[a]) * inv[a]
+        tb = (grid_plane(lo[a], size, c[a] + 1) - o[a]) * inv[a]
         if inv[a] < 0.0:
             tmp = ta
             ta = tb
@@ -340,15 +343,16 @@ def node_span(h: Octree, o: wp.vec3, inv: wp.vec3, pad: wp.vec3, depth: int, c: 
     return tn, tf
 
 
-@wp.func
-def node_mids(h: Octree, o: wp.vec3, inv: wp.vec3, pad: wp.vec3, depth: int, c: wp.vec3i):
+@wp.func(inline=True)
+def node_mids(sizes: wp.array(dtype=float), lo: wp.vec3, o: wp.vec3, inv: wp.vec3, pad: wp.vec3, depth: int,
+              c: wp.vec3i):
     """Per axis t_mid - pad and t_mid + pad of node (depth, c)'s mid-plane: where the fat ray enters
     the far half and leaves the near half."""
-    half = h.sizes[depth + 1]
+    half = sizes[depth + 1]
     mlo = wp.vec3(0.0, 0.0, 0.0)
     mhi = wp.vec3(0.0, 0.0, 0.0)
     for a in range(3):
-        tm = (grid_plane(h.lo[a], half, 2 * c[a] + 1) - o[a]) * inv[a]
+        tm = (grid_plane(lo[a], half, 2 * c[a] + 1) - o[a]) * inv[a]
         mlo[a] = tm - pad[a]
         mhi[a] = tm + pad[a]
     return mlo, mhi
@@ -362,13 +366,25 @@ def octree_traverse(h: Octree, ray: Ray, tmin: float, tmax: float, any_hit: int)
         return best
     o = ray.o
     rho = fat_radius(o, h.lo, h.hi)
+    # a small object seen from very far: the fat ray (cube of half-size rho) spans w leaves of the
+    # deepest level at once and would visit about as many nodes as there are (w^2 per step over at
+    # most 3 * 2^depth steps, as the grids' sweep_too_wide): every triangle once instead
+    w = 1.0 + 2.0 * rho / h.sizes[h.depth]
+    if w >= 2.0 and w * w * 3.0 * float(1 << h.depth) > float(h.words.shape[0] / 2):
+        return all_triangles(h.tris, ray, tmin, tmax, any_hit)
     inv, pad = plane_recips(ray, rho)
     pmax = wp.max(wp.max(pad[0], pad[1]), pad[2])
     mirror = int(0)
     for a in range(3):
         if inv[a] < 0.0:
             mirror = mirror | (1 << a)
-    words = h.words
+    words = h.words  # hoisted: one copy per ray
+    parents = h.parents
+    prims = h.prims
+    sizes = h.sizes
+    tris = h.tris
+    lo = h.lo
+    max_steps = h.max_steps
     best.t = tmax
     node = int(0)
     depth = int(0)
@@ -379,10 +395,10 @@ def octree_traverse(h: Octree, ray: Ray, tmin: float, tmax: float, any_hit: int)
     mb = mailbox_vec(-1)  # the grids' direct-mapped cache of the triangles tested
     # the root: entered when its fat interval is not empty. tn, tf: the current node's interval
     # (known after a descent, recomputed after an ascent)
-    tn, tf = node_span(h, o, inv, pad, 0, c, tmin, tmax)
+    tn, tf = node_span(sizes, lo, o, inv, pad, 0, c, tmin, tmax)
     go = tn <= tf
     known = bool(True)
-    while go and steps < h.max_steps:
+    while go and steps < max_steps:
         steps += 1
         w0 = words[2 * node]
         up = bool(True)
@@ -391,11 +407,11 @@ def octree_traverse(h: Octree, ray: Ray, tmin: float, tmax: float, any_hit: int)
             off = words[2 * node + 1]
             t_prev = best.t
             for q in range(n):
-                prim = h.prims[off + q]
+                prim = prims[off + q]
                 slot = prim & MAILBOX_MASK
                 if mb[slot] != prim:  # else tested in an earlier leaf already (it spans several)
                     mb[slot] = prim
-                    best = test_prim(h.tris, ray, prim, tmin, best)
+                    best = test_prim(tris, ray, prim, tmin, best)
                     if any_hit != 0 and best.prim >= 0:
                         break
             if any_hit != 0 and best.prim >= 0:
@@ -406,8 +422,8 @@ def octree_traverse(h: Octree, ray: Ray, tmin: float, tmax: float, any_hit: int)
                 break  # every later node starts after the best hit
         else:
             if not known:
-                tn, tf = node_span(h, o, inv, pad, depth, c, tmin, tmax)
-            mlo, mhi = node_mids(h, o, inv, pad, depth, c)
+                tn, tf = node_span(sizes, lo, o, inv, pad, depth, c, tmin, tmax)
+            mlo, mhi = node_mids(sizes, lo, o, inv, pad, depth, c)
             mask = child_mask(w0)
             cut = best.t
             if exhaustive:
@@ -437,11 +453,11 @@ def octree_traverse(h: Octree, ray: Ray, tmin: float, tmax: float, any_hit: int)
                 break
             k = (c[0] & 1) | ((c[1] & 1) << 1) | ((c[2] & 1) << 2)
             kk = (k ^ mirror) + 1
-            node = h.parents[node]
+            node = parents[node]
             depth -= 1
             c = wp.vec3i(c[0] >> 1, c[1] >> 1, c[2] >> 1)
             known = False
-    if steps >= h.max_steps:
+    if steps >= max_steps:
         best.capped = 1  # the safety cap: never expected (each node is entered once, resumed <= 8 times)
     best.cost = best.cost + steps
     if best.prim < 0:

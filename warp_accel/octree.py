@@ -256,6 +256,7 @@ class OctreeAccel(Accel):
         h.sizes = sizes
         h.lo = lo_v
         h.hi = wp.vec3(*(lo + edge).astype(np.float32).tolist())
+        h.depth = int(depth)
         h.max_steps = 2 * node_total + 2
         self.handle = h
         self._lo = lo.astype(np.float32)

@@ -50,7 +50,7 @@ class LightBufferHandle:
     light: wp.vec3d
     res: int  # R
     cell_start: wp.array(dtype=int)  # 6 R^2 + 2: key c's slots are slots[cell_start[c]:cell_start[c + 1]]
-    slots: wp.array(dtype=int)  # BVH leaf slots (h.bvh.tris order), each list by near_dist descending
+    slots: wp.array(dtype=int)  # BVH leaf slots (h.bvh.tris order), each list larger footprints first
     near_dist: wp.array(dtype=float)  # per slot: a lower bound of the distance from the light to T (+- e)
     near_radius: wp.float64
     o_bound: float  # largest |origin coordinate| for which e holds
@@ -178,25 +178,20 @@ def tri_margin(lb: LightBufferHandle, j: int, e: wp.float64):
 
 
 @wp.kernel
-def slot_distances(lb: LightBufferHandle, e: wp.float64, keys: wp.array(dtype=float), vals: wp.array(dtype=int),
-                   near_dist: wp.array(dtype=float)):
+def slot_distances(lb: LightBufferHandle, e: wp.float64, near_dist: wp.array(dtype=float)):
     """Per slot: its box distance from the light less 2 e (every point within e of T is farther),
-    rounded down to float32; sort keys (-distance) that order every list far to near."""
+    rounded down to float32."""
     j = wp.tid()
     p0, p1, p2 = slot_vertices(lb.bvh.tris, j)
     dist = box_distance(p0 - lb.light, p1 - lb.light, p2 - lb.light) - wp.float64(2.0) * e
-    x = float(wp.max(dist, wp.float64(0.0)) * wp.float64(0.999999))
-    keys[j] = -x
-    vals[j] = j
-    near_dist[j] = x
+    near_dist[j] = float(wp.max(dist, wp.float64(0.0)) * wp.float64(0.999999))
 
 
 @wp.kernel
-def count_cells(lb: LightBufferHandle, e: wp.float64, order: wp.array(dtype=int), counts: wp.array(dtype=int),
-                total: wp.array(dtype=wp.int64)):
-    """counts[r]: the cell references of slot order[r] (the slots far to near)."""
-    rank = wp.tid()
-    j = order[rank]
+def count_cells(lb: LightBufferHandle, e: wp.float64, counts: wp.array(dtype=int), total: wp.array(dtype=wp.int64),
+                keys: wp.array(dtype=float), vals: wp.array(dtype=int)):
+    """counts[j]: the cell references of slot j; sort keys -count (lists: larger footprints first)."""
+    j = wp.tid()
     p0, p1, p2, m = tri_margin(lb, j, e)
     c = int(1)  # the near list
     if m >= wp.float64(0.0):
@@ -205,14 +200,23 @@ def count_cells(lb: LightBufferHandle, e: wp.float64, order: wp.array(dtype=int)
             r = face_rect(p0, p1, p2, f, lb.res, m)
             if r[0] <= r[1] and r[2] <= r[3]:
                 c += (r[1] - r[0] + 1) * (r[3] - r[2] + 1)
-    counts[rank] = c
+    counts[j] = c
+    keys[j] = -float(c)
+    vals[j] = j
     wp.atomic_add(total, 0, wp.int64(c))
+
+
+@wp.kernel
+def gather_counts(order: wp.array(dtype=int), counts: wp.array(dtype=int), ranked: wp.array(dtype=int)):
+    r = wp.tid()
+    ranked[r] = counts[order[r]]
 
 
 @wp.kernel
 def emit_cells(lb: LightBufferHandle, e: wp.float64, order: wp.array(dtype=int), offsets: wp.array(dtype=int),
                keys: wp.array(dtype=int), vals: wp.array(dtype=int)):
-    """(cell key, slot) of every reference, slots far to near (the stable sort by key keeps it)."""
+    """(cell key, slot) of every reference, slots by footprint descending (order; the stable sort by
+    key keeps it)."""
     rank = wp.tid()
     j = order[rank]
     p0, p1, p2, m = tri_margin(lb, j, e)
@@ -332,28 +336,20 @@ def segment_cell(lb: LightBufferHandle, o3: wp.vec3, d3: wp.vec3, tmin: float, t
 
 @wp.func
 def scan_list(lb: LightBufferHandle, ray: Ray, key: int, tmin: float, far: float, budget: int, best: Hit):
-    """Tests list `key` from its first triangle whose near_dist is <= far (the list is sorted by
-    near_dist descending: those before it lie beyond the segment; a binary search) to its end,
-    nearest the segment's far end (the shadow ray's origin) first, until a hit or `budget` tests;
-    (hit so far, budget left, -1 when the budget ran out with triangles left)."""
+    """Tests list `key` in its order (larger footprints first) until a hit or `budget` tests,
+    skipping triangles whose near_dist exceeds far (they lie beyond the segment); (hit so far,
+    budget left, -1 when the budget ran out with triangles left)."""
     out = best
     left = budget
-    lo = lb.cell_start[key]
-    hi = lb.cell_start[key + 1]
-    end = hi
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if lb.near_dist[lb.slots[mid]] > far:
-            lo = mid + 1
-        else:
-            hi = mid
-    for s in range(lo, end):
-        if left == 0:
-            return out, -1
-        left -= 1
-        out = test_prim(lb.bvh.tris, ray, lb.slots[s], tmin, out)
-        if out.prim >= 0:
-            return out, left
+    for s in range(lb.cell_start[key], lb.cell_start[key + 1]):
+        j = lb.slots[s]
+        if lb.near_dist[j] <= far:
+            if left == 0:
+                return out, -1
+            left -= 1
+            out = test_prim(lb.bvh.tris, ray, j, tmin, out)
+            if out.prim >= 0:
+                return out, left
     return out, left
 
 

@@ -9,7 +9,7 @@ one point light whose cells list the triangles that may occlude what is seen thr
 
 ``lb.trace`` is ``Accel.trace`` (same inputs, validation and Hits); any-hit rays whose segment, as
 seen from the light, lies in one cell test that cell's list and the near list, near to far from the
-light, up to the segment's distance (``cost`` 1 + tests); every other ray (crossing a cell border,
+light, larger footprints first, skipping triangles beyond the segment's distance (``cost`` 1 + tests); every other ray (crossing a cell border,
 tmax infinite, origin beyond ``stats['o_bound']``, lists not finished within ``max_list`` tests) is
 the BVH's any-hit traversal; closest-hit rays are the BVH's. The hit /
 miss decision equals brute force's any-hit on every ray (prim: any occluder). The light buffer keeps
@@ -123,27 +123,31 @@ class LightBuffer(Accel):
         h.cell_start = wp.empty(0, dtype=int, device=dev)
         h.slots = wp.empty(0, dtype=int, device=dev)
         h.near_dist = wp.empty(n, dtype=float, device=dev)
-        dkeys = wp.empty(max(2, 2 * n), dtype=float, device=dev)
-        order = wp.empty(max(2, 2 * n), dtype=int, device=dev)
-        wp.launch(LK.slot_distances, n, [h, wp.float64(e), dkeys, order, h.near_dist], device=dev)
-        if n > 1:
-            wp.utils.radix_sort_pairs(dkeys, order, n)
-        del dkeys
+        wp.launch(LK.slot_distances, n, [h, wp.float64(e), h.near_dist], device=dev)
         passes["distances"] = time.perf_counter() - t
         t = time.perf_counter()
         counts = wp.empty(max(1, n), dtype=int, device=dev)
-        offsets = wp.empty(max(1, n), dtype=int, device=dev)
         total = wp.zeros(1, dtype=wp.int64, device=dev)
-        wp.launch(LK.count_cells, n, [h, wp.float64(e), order, counts, total], device=dev)
+        okeys = wp.empty(max(2, 2 * n), dtype=float, device=dev)
+        order = wp.empty(max(2, 2 * n), dtype=int, device=dev)
+        wp.launch(LK.count_cells, n, [h, wp.float64(e), counts, total, okeys, order], device=dev)
         refs = int(total.numpy()[0])
         passes["count"] = time.perf_counter() - t
         check_budget("light_buffer", self._fixed_bytes(r) + 16 * refs + 4 * refs, self.param("max_memory_bytes"),
                      f"{refs} cell references (resolution {r})", "resolution")
         if refs >= 2**31 // 2:
             raise ValueError(f"light_buffer: {refs} cell references exceed the int32 sort; lower resolution")
+        t = time.perf_counter()
+        if n > 1:
+            wp.utils.radix_sort_pairs(okeys, order, n)  # larger footprints first, stable
+        del okeys
+        ranked = wp.empty(max(1, n), dtype=int, device=dev)
+        offsets = wp.empty(max(1, n), dtype=int, device=dev)
+        wp.launch(LK.gather_counts, n, [order, counts, ranked], device=dev)
+        passes["order"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        wp.utils.array_scan(counts, offsets, inclusive=False)
+        wp.utils.array_scan(ranked, offsets, inclusive=False)
         passes["scan"] = time.perf_counter() - t
         t = time.perf_counter()
         keys = wp.empty(max(2, 2 * refs), dtype=int, device=dev)
@@ -159,7 +163,7 @@ class LightBuffer(Accel):
         wp.launch(LK.cell_starts, ncells + 2, [keys, refs, starts], device=dev)
         slots = wp.clone(vals[:refs]) if refs else wp.empty(0, dtype=int, device=dev)
         passes["ranges"] = time.perf_counter() - t
-        del keys, vals, counts, offsets, order
+        del keys, vals, counts, ranked, offsets, order
         h.cell_start = starts
         h.slots = slots
         self.arrays["cell_start"] = starts

@@ -26,8 +26,14 @@ Why a query that uses the lists is exact (the build is conservative, float64 thr
   points lie inside one cell (by a margin that covers float64 rounding), the segments lie in that
   cell's cone (it is convex), so the cell list plus the near list hold every triangle the ray's test
   can report. Otherwise (the segment crosses a cell border, ends at the light's position, tmax is
-  infinite, the origin is too large, or the cell's list is longer than max_list) the query is the
-  BVH's any-hit traversal (traverse_wide4)."""
+  infinite, the origin is too large, or the lists are not finished within max_list triangle tests)
+  the query is the BVH's any-hit traversal (traverse_wide4).
+- Lists hold larger footprints (more cells) first; a triangle whose lower-bound distance from L
+  (near_dist) exceeds the segment's largest distance cannot meet it and is skipped untested.
+- The assumption behind e is the BVH's (its boxes rely on it alike): a test's decision errors act
+  like moving the triangle by at most e, and the reported t is the float32 rounding of the exact
+  plane distance. For rays grazing a triangle's plane the point at t and the point within e of T
+  may lie apart along the ray; no proof covers that case, the tests (brute force, every ray) do."""
 
 import warp as wp
 

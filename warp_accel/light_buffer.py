@@ -8,10 +8,10 @@ one point light whose cells list the triangles that may occlude what is seen thr
     occluded = lb.trace(so, sd, tmax=stmax, any_hit=True).prim >= 0
 
 ``lb.trace`` is ``Accel.trace`` (same inputs, validation and Hits); any-hit rays whose segment, as
-seen from the light, lies in one cell test that cell's list and the near list, near to far from the
-light, larger footprints first, skipping triangles beyond the segment's distance (``cost`` 1 + tests); every other ray (crossing a cell border,
-tmax infinite, origin beyond ``stats['o_bound']``, lists not finished within ``max_list`` tests) is
-the BVH's any-hit traversal; closest-hit rays are the BVH's. The hit /
+seen from the light, lies in one cell test that cell's list and the near list, larger footprints
+first, skipping triangles farther from the light than the segment (``cost`` 1 + tests); every other
+ray (crossing a cell border, tmax infinite, origin beyond ``stats['o_bound']``, lists not finished
+within ``max_list`` tests) is the BVH's any-hit traversal; closest-hit rays are the BVH's. The hit /
 miss decision equals brute force's any-hit on every ray (prim: any occluder). The light buffer keeps
 only the cell lists (``memory_bytes``); the BVH (its triangles, the fallback) is shared, not copied.
 It is not a registered structure kind (it needs a BVH and a light)."""

@@ -55,15 +55,15 @@ def check_packet(packet) -> tuple:
     return ph, pw
 
 
-def check_accel(accel):
-    """The BVH build whose 4-wide tree the packets walk."""
+def check_accel(accel, what="ray packets"):
+    """The BVH build whose 4-wide tree ``what`` walks."""
     from .bvh import BvhAccel
 
     if not isinstance(accel, BvhAccel):
-        raise TypeError(f"ray packets need a 'bvh' structure (warp_accel.build(scene, 'bvh')), got "
+        raise TypeError(f"{what} need(s) a 'bvh' structure (warp_accel.build(scene, 'bvh')), got "
                         f"{getattr(accel, 'kind', type(accel).__name__)!r}")
     if not accel.keeps_wide() or accel.handle.num_wnodes == 0:
-        raise ValueError("ray packets walk the 4-wide tree: build the bvh with the default traversal (wide4)")
+        raise ValueError(f"{what} walk(s) the 4-wide tree: build the bvh with the default traversal (wide4)")
 
 
 def trace_packets(accel, origins, directions, tmin=0.0, tmax=np.inf, packet=(2, 2), any_hit=False, threads=None,

@@ -1871,3 +1871,447 @@ def bvh_closest_hit(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: flo
 def bvh_any_hit(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
     """Any hit in [tmin, tmax) (occlusion): the 4-wide traversal."""
     return bvh_any_hit_wide4(h, o, d, tmin, tmax)
+
+
+# ---------------------------------------------------------------- bottom-up (PLOC) build and reinsertion
+#
+# Both work on a pointer tree (ClusterTree): node k has a box, two children (left < 0: a leaf,
+# holding plist[first : first + count]) and a parent (-1: the root). PLOC makes one with a leaf per
+# triangle (leaves 0..n-1 in Morton order (kdtree.morton_codes), interior nodes n..2n-2 in merge order); a top-down build
+# is converted to one (clusters_from_nodes); reinsertion moves its subtrees; emit_cluster_tree
+# turns it into the depth-first BvhNode layout every traversal, the 4-wide collapse and the refit use.
+
+
+@wp.struct
+class ClusterTree:
+    lo: wp.array(dtype=wp.vec3)
+    hi: wp.array(dtype=wp.vec3)
+    left: wp.array(dtype=int)  # -1: a leaf
+    right: wp.array(dtype=int)
+    parent: wp.array(dtype=int)  # -1: the root
+    first: wp.array(dtype=int)  # leaf: its first entry of plist
+    count: wp.array(dtype=int)  # leaf: its primitives
+    plist: wp.array(dtype=int)  # primitive ids
+
+
+@wp.kernel
+def ploc_leaves(sorted_prims: wp.array(dtype=int), tri_lo: wp.array(dtype=wp.vec3), tri_hi: wp.array(dtype=wp.vec3),
+                ct: ClusterTree, clusters: wp.array(dtype=int)):
+    """Leaf i holds the i-th triangle in Morton order; the first cluster array lists the leaves."""
+    i = wp.tid()
+    p = sorted_prims[i]
+    ct.lo[i] = tri_lo[p]
+    ct.hi[i] = tri_hi[p]
+    ct.left[i] = -1
+    ct.right[i] = -1
+    ct.parent[i] = -1
+    ct.first[i] = i
+    ct.count[i] = 1
+    ct.plist[i] = p
+    clusters[i] = i
+
+
+@wp.kernel
+def ploc_nearest(m: int, radius: int, pair_mode: int, clusters: wp.array(dtype=int), ct: ClusterTree,
+                 nn: wp.array(dtype=int)):
+    """Each cluster's nearest neighbour within radius positions: the smallest merged box surface,
+    ties to the lower position (a strict total order on pairs, so the best pair overall is mutual and
+    every pass merges). pair_mode (the iteration cap was reached): neighbours i ^ 1, which halves the
+    clusters every pass."""
+    i = wp.tid()
+    if pair_mode != 0:
+        j = i ^ 1
+        if j >= m:
+            j = i
+        nn[i] = j
+        return
+    a = clusters[i]
+    lo = ct.lo[a]
+    hi = ct.hi[a]
+    best = float(0.0)
+    bj = i
+    for j in range(wp.max(0, i - radius), wp.min(m, i + radius + 1)):
+        if j != i:
+            b = clusters[j]
+            d = half_area(vmin(lo, ct.lo[b]), vmax(hi, ct.hi[b]))
+            if bj == i or d < best:
+                best = d
+                bj = j
+    nn[i] = bj
+
+
+@wp.kernel
+def ploc_flags(nn: wp.array(dtype=int), merge: wp.array(dtype=int), keep: wp.array(dtype=int)):
+    """Mutual neighbours merge at the lower position; the upper one is dropped."""
+    i = wp.tid()
+    j = nn[i]
+    mutual = j != i and nn[j] == i
+    merge[i] = 0
+    keep[i] = 1
+    if mutual and i < j:
+        merge[i] = 1
+    if mutual and i > j:
+        keep[i] = 0
+
+
+@wp.kernel
+def ploc_merge(base: int, clusters: wp.array(dtype=int), nn: wp.array(dtype=int), merge: wp.array(dtype=int),
+               merge_end: wp.array(dtype=int), keep: wp.array(dtype=int), keep_end: wp.array(dtype=int),
+               ct: ClusterTree, out: wp.array(dtype=int)):
+    """New nodes base + (merges before i), numbered by the inclusive scan merge_end; the kept
+    clusters compacted in order by the inclusive scan keep_end."""
+    i = wp.tid()
+    if keep[i] == 0:
+        return
+    c = clusters[i]
+    if merge[i] != 0:
+        b = clusters[nn[i]]
+        node = base + merge_end[i] - 1
+        ct.lo[node] = vmin(ct.lo[c], ct.lo[b])
+        ct.hi[node] = vmax(ct.hi[c], ct.hi[b])
+        ct.left[node] = c
+        ct.right[node] = b
+        ct.parent[node] = -1
+        ct.first[node] = 0
+        ct.count[node] = 0
+        ct.parent[c] = node
+        ct.parent[b] = node
+        c = node
+    out[keep_end[i] - 1] = c
+
+
+@wp.kernel
+def clusters_from_nodes(nodes: wp.array(dtype=BvhNode), ct: ClusterTree):
+    """The depth-first tree as a pointer tree (same indices; plist is its prim_idx)."""
+    d = wp.tid()
+    nd = nodes[d]
+    ct.lo[d] = nd.lo
+    ct.hi[d] = nd.hi
+    if d == 0:
+        ct.parent[0] = -1
+    if nd.skip < 0:
+        ct.left[d] = -1
+        ct.right[d] = -1
+        ct.first[d] = nd.first
+        ct.count[d] = -nd.skip
+    else:
+        ct.left[d] = d + 1
+        ct.right[d] = nd.first
+        ct.first[d] = 0
+        ct.count[d] = 0
+        ct.parent[d + 1] = d
+        ct.parent[nd.first] = d
+
+
+@wp.func
+def collect_prims(ct: ClusterTree, k: int, slot: int, stack: wp.array(dtype=int), order: wp.array(dtype=int)) -> int:
+    """Writes the primitives of subtree k, leaves left to right, to order[slot:]; returns the end."""
+    top = int(1)
+    stack[0] = k
+    for _it in range(stack.shape[0]):  # each pass pops one node of the subtree
+        if top == 0:
+            break
+        top -= 1
+        c = stack[top]
+        if ct.left[c] < 0:
+            for j in range(ct.count[c]):
+                order[slot] = ct.plist[ct.first[c] + j]
+                slot += 1
+        else:
+            stack[top] = ct.right[c]
+            stack[top + 1] = ct.left[c]
+            top += 2
+    return slot
+
+
+@wp.func
+def slots_bounds(tri_lo: wp.array(dtype=wp.vec3), tri_hi: wp.array(dtype=wp.vec3), order: wp.array(dtype=int),
+                 s: int, c: int):
+    lo = tri_lo[order[s]]
+    hi = tri_hi[order[s]]
+    for j in range(s + 1, s + c):
+        lo = vmin(lo, tri_lo[order[j]])
+        hi = vmax(hi, tri_hi[order[j]])
+    return lo, hi
+
+
+@wp.kernel
+def emit_cluster_tree(root: wp.array(dtype=int), num: int, ct: ClusterTree, max_leaf: int, cost_ratio: float,
+                      max_depth: int, tri_lo: wp.array(dtype=wp.vec3), tri_hi: wp.array(dtype=wp.vec3),
+                      pre: wp.array(dtype=int), stack: wp.array(dtype=int), cnt: wp.array(dtype=int),
+                      cost: wp.array(dtype=float), leafwin: wp.array(dtype=int), estack: wp.array(dtype=wp.vec4i),
+                      nodes: wp.array(dtype=BvhNode), order: wp.array(dtype=int), info: wp.array(dtype=int)):
+    """One thread: the pointer tree (num nodes reachable from root[0]) to the depth-first layout.
+    Bottom-up, each subtree's SAH cost (Ct = 1, Ci = cost_ratio, unnormalised areas) as a leaf
+    (<= max_leaf primitives) or split: a subtree that is cheaper as one leaf becomes one (its
+    primitives contiguous). Top-down, in depth-first order: a node is split as in the pointer tree
+    while its larger child can still reach leaves by balanced halving within max_depth; otherwise
+    its primitives are halved by index (the top-down builders' fallback), so depth <= max_depth
+    whenever the root's balanced halving fits (BvhAccel._check_params). Children go larger surface
+    first, as emit_node. info: nodes, depth, 1 if the emit stack overflowed (a bug)."""
+    # parents before children
+    top = int(1)
+    stack[0] = root[0]
+    npre = int(0)
+    for _it in range(num):
+        if top == 0:
+            break
+        top -= 1
+        k = stack[top]
+        pre[npre] = k
+        npre += 1
+        if ct.left[k] >= 0:
+            stack[top] = ct.right[k]
+            stack[top + 1] = ct.left[k]
+            top += 2
+    # bottom-up costs
+    for t in range(npre):
+        k = pre[npre - 1 - t]
+        a = half_area(ct.lo[k], ct.hi[k])
+        l = ct.left[k]
+        if l < 0:
+            cnt[k] = ct.count[k]
+            cost[k] = cost_ratio * float(cnt[k]) * a
+            leafwin[k] = 0
+            if cnt[k] <= max_leaf:
+                leafwin[k] = 1
+        else:
+            r = ct.right[k]
+            cnt[k] = cnt[l] + cnt[r]
+            split = a + cost[l] + cost[r]
+            as_leaf = cost_ratio * float(cnt[k]) * a
+            leafwin[k] = 0
+            cost[k] = split
+            if cnt[k] <= max_leaf and as_leaf <= split:
+                leafwin[k] = 1
+                cost[k] = as_leaf
+    # top-down emit: entries (node, depth, parent to patch with this index or -1, count);
+    # node >= 0: a pointer-tree node, node < 0: the slots [-1 - node, -1 - node + count) to halve
+    cap = estack.shape[0]
+    etop = int(1)
+    estack[0] = wp.vec4i(root[0], 0, -1, 0)
+    nxt = int(0)
+    slot = int(0)
+    deepest = int(0)
+    overflow = int(0)
+    for _it in range(2 * order.shape[0]):  # every pass emits one node; at most 2 * primitives - 1 of them
+        if etop == 0:
+            break
+        etop -= 1
+        e = estack[etop]
+        d = nxt
+        nxt += 1
+        if e[2] >= 0:
+            pn = nodes[e[2]]
+            pn.first = d
+            nodes[e[2]] = pn
+        depth = e[1]
+        deepest = wp.max(deepest, depth)
+        k = e[0]
+        s = int(0)
+        c = int(0)
+        node = BvhNode()
+        if k >= 0:
+            node.lo = ct.lo[k]
+            node.hi = ct.hi[k]
+            l = ct.left[k]
+            r = ct.right[k]
+            if leafwin[k] != 0:
+                node.first = slot
+                node.skip = -cnt[k]
+                slot = collect_prims(ct, k, slot, stack, order)
+                nodes[d] = node
+                continue
+            if l >= 0 and depth + 1 + depth_need(wp.max(cnt[l], cnt[r]), max_leaf) <= max_depth:
+                if half_area(ct.lo[r], ct.hi[r]) > half_area(ct.lo[l], ct.hi[l]):
+                    l = ct.right[k]
+                    r = ct.left[k]
+                node.first = 0
+                node.skip = 0  # set by the skip pass below
+                nodes[d] = node
+                if etop + 2 > cap:
+                    overflow = 1
+                    break
+                estack[etop] = wp.vec4i(r, depth + 1, d, 0)
+                estack[etop + 1] = wp.vec4i(l, depth + 1, -1, 0)
+                etop += 2
+                continue
+            s = slot
+            c = cnt[k]
+            slot = collect_prims(ct, k, slot, stack, order)
+        else:
+            s = -1 - k
+            c = e[3]
+            blo, bhi = slots_bounds(tri_lo, tri_hi, order, s, c)
+            node.lo = blo
+            node.hi = bhi
+        if c <= max_leaf:
+            node.first = s
+            node.skip = -c
+            nodes[d] = node
+            continue
+        node.first = 0
+        node.skip = 0
+        nodes[d] = node
+        h = c // 2
+        if etop + 2 > cap:
+            overflow = 1
+            break
+        estack[etop] = wp.vec4i(-1 - (s + h), depth + 1, d, c - h)
+        estack[etop + 1] = wp.vec4i(-1 - s, depth + 1, -1, h)
+        etop += 2
+    # skip indices: an interior node's subtree ends where its second child's does
+    for t in range(nxt):
+        i = nxt - 1 - t
+        nd = nodes[i]
+        if nd.skip >= 0:
+            nd.skip = node_skip(nodes[nd.first], nd.first)
+            nodes[i] = nd
+    info[0] = nxt
+    info[1] = deepest
+    info[2] = overflow
+
+
+@wp.kernel
+def copy_nodes(src: wp.array(dtype=BvhNode), dst: wp.array(dtype=BvhNode)):
+    i = wp.tid()
+    dst[i] = src[i]
+
+
+@wp.kernel
+def reinsert_keys(ct: ClusterTree, keys: wp.array(dtype=float), vals: wp.array(dtype=int)):
+    """Inefficiency of each node (Bittner et al. 2013, m_comb = m_area * m_sum * m_min; a leaf is its
+    own child), negated: an ascending sort puts the worst first."""
+    i = wp.tid()
+    a = half_area(ct.lo[i], ct.hi[i])
+    m = a
+    l = ct.left[i]
+    if l >= 0:
+        al = half_area(ct.lo[l], ct.hi[l])
+        ar = half_area(ct.lo[ct.right[i]], ct.hi[ct.right[i]])
+        m = a * (a / wp.max(0.5 * (al + ar), 1.0e-30)) * (a / wp.max(wp.min(al, ar), 1.0e-30))
+    keys[i] = -m
+    vals[i] = i
+
+
+@wp.func
+def refit_up(ct: ClusterTree, k: int):
+    """Boxes of k and its ancestors from their children."""
+    for _it in range(ct.lo.shape[0]):
+        if k < 0:
+            break
+        l = ct.left[k]
+        r = ct.right[k]
+        ct.lo[k] = vmin(ct.lo[l], ct.lo[r])
+        ct.hi[k] = vmax(ct.hi[l], ct.hi[r])
+        k = ct.parent[k]
+
+
+@wp.func
+def replace_child(ct: ClusterTree, g: int, old: int, new: int):
+    if ct.left[g] == old:
+        ct.left[g] = new
+    else:
+        ct.right[g] = new
+
+
+@wp.func
+def heap_push(hn: wp.array(dtype=int), hk: wp.array(dtype=float), size: int, node: int, key: float) -> int:
+    """Binary min-heap on key in (hn, hk); returns the new size."""
+    i = size
+    for _it in range(32):
+        if i == 0:
+            break
+        p = (i - 1) // 2
+        if hk[p] <= key:
+            break
+        hn[i] = hn[p]
+        hk[i] = hk[p]
+        i = p
+    hn[i] = node
+    hk[i] = key
+    return size + 1
+
+
+@wp.func
+def heap_pop(hn: wp.array(dtype=int), hk: wp.array(dtype=float), size: int) -> int:
+    """Removes the top (read it from hn[0], hk[0] first); returns the new size."""
+    size -= 1
+    node = hn[size]
+    key = hk[size]
+    i = int(0)
+    for _it in range(32):
+        c = 2 * i + 1
+        if c >= size:
+            break
+        if c + 1 < size and hk[c + 1] < hk[c]:
+            c += 1
+        if hk[c] >= key:
+            break
+        hn[i] = hn[c]
+        hk[i] = hk[c]
+        i = c
+    if size > 0:
+        hn[i] = node
+        hk[i] = key
+    return size
+
+
+@wp.kernel
+def reinsert_serial(ct: ClusterTree, root: wp.array(dtype=int), cands: wp.array(dtype=int), num: int,
+                    hn: wp.array(dtype=int), hk: wp.array(dtype=float), moved: wp.array(dtype=int)):
+    """One thread, candidates in order: take subtree x out (its parent p leaves with it, the sibling
+    takes p's place), find the node whose sibling it is best made by branch and bound (Bittner et al.
+    2013: cost = the new parent's surface plus the growth of every ancestor; a subtree is pruned
+    when its induced cost plus x's surface cannot beat the best), and put it back there with p as
+    the new parent. The old place is a candidate, so the sum of interior surfaces never grows
+    (up to rounding). moved[0] counts the subtrees that changed place."""
+    for t in range(num):
+        x = cands[t]
+        r0 = root[0]
+        p = ct.parent[x]
+        if x == r0 or p == r0:
+            continue
+        g = ct.parent[p]
+        s = ct.left[p]
+        if s == x:
+            s = ct.right[p]
+        replace_child(ct, g, p, s)
+        ct.parent[s] = g
+        refit_up(ct, g)
+        lo = ct.lo[x]
+        hi = ct.hi[x]
+        ax = half_area(lo, hi)
+        best = s
+        best_cost = float(INF)
+        size = heap_push(hn, hk, 0, r0, 0.0)
+        for _it in range(hn.shape[0]):  # every pass pops one node (each node is pushed once)
+            if size == 0:
+                break
+            c = hn[0]
+            ic = hk[0]
+            size = heap_pop(hn, hk, size)
+            if ic + ax >= best_cost:
+                break
+            u = half_area(vmin(lo, ct.lo[c]), vmax(hi, ct.hi[c]))
+            if ic + u < best_cost:
+                best_cost = ic + u
+                best = c
+            if ct.left[c] >= 0:
+                ic2 = ic + u - half_area(ct.lo[c], ct.hi[c])
+                if ic2 + ax < best_cost and size + 2 <= hn.shape[0]:
+                    size = heap_push(hn, hk, size, ct.left[c], ic2)
+                    size = heap_push(hn, hk, size, ct.right[c], ic2)
+        if best != s:
+            moved[0] = moved[0] + 1
+        gb = ct.parent[best]
+        if gb < 0:
+            root[0] = p
+        else:
+            replace_child(ct, gb, best, p)
+        ct.parent[p] = gb
+        ct.left[p] = best
+        ct.right[p] = x
+        ct.parent[best] = p
+        ct.parent[x] = p
+        refit_up(ct, p)

@@ -1,5 +1,5 @@
-"""bvh: bounding volume hierarchy built level by level in kernels (median, binned SAH, sweep SAH),
-stored depth-first with skip indices; stackless, ordered-stack and closest-first-heap traversals of
+"""bvh: bounding volume hierarchy built level by level in kernels (median, binned SAH, sweep SAH) or
+bottom-up by agglomerative clustering (PLOC), optionally improved by subtree reinsertion, stored depth-first with skip indices; stackless, ordered-stack and closest-first-heap traversals of
 the binary tree, and a 4-wide tree collapsed from it by the SAH (the default traversal)."""
 
 import math
@@ -9,11 +9,15 @@ import numpy as np
 import warp as wp
 
 from .kernels import bvh as K
+from .kernels import kdtree as KD  # its Morton codes order the PLOC leaves
 
 from .accel import Accel, make_trace_kernel, register
 from .params import Param, check_budget
 
-BUILDERS = ("binned_sah", "sweep_sah", "median")
+BUILDERS = ("binned_sah", "sweep_sah", "median")  # top-down, level by level
+# bottom-up: PLOC, parallel locally-ordered clustering (Meister & Bittner 2018) of the Morton-sorted
+# triangles into a pointer tree, then emitted to the same depth-first layout (emit_cluster_tree)
+BOTTOM_UP = ("ploc",)
 # traversal -> (closest-hit query, any-hit query)
 TRAVERSALS = {
     "stackless": (K.bvh_closest_hit_stackless, K.bvh_any_hit_stackless),
@@ -41,7 +45,18 @@ class BvhAccel(Accel):
     def schema(cls):
         return {
             "builder": Param("binned_sah", "binary tree builder: binned SAH, exact sweep SAH (binned below "
-                             "sweep_levels), or median split", "str", choices=BUILDERS),
+                             "sweep_levels), median split (top-down), or ploc (bottom-up clustering)", "str",
+                             choices=BUILDERS + BOTTOM_UP),
+            "ploc_radius": Param(16, "ploc: neighbours searched on each side in the Morton-sorted cluster array",
+                                 "int", lo=1, hi=256),
+            "ploc_max_iterations": Param(None, "ploc: nearest-neighbour merge passes before the clusters left are "
+                                         "paired off by position (halving per pass); None: 8 * log2(triangles) + 32",
+                                         "int", lo=0, hi=1 << 20, none=True),
+            "reinsert_passes": Param(0, "after any builder: passes of subtree reinsertion (Bittner et al. 2013), "
+                                     "each moving the reinsert_batch most inefficient nodes to their best place; "
+                                     "0: off", "int", lo=0, hi=64),
+            "reinsert_batch": Param(0.05, "reinsertion: fraction of the tree's nodes taken out per pass", "number",
+                                    lo=0.0, lo_open=True, hi=1.0),
             "traversal": Param("auto", "closest-hit traversal (and any-hit unless any_traversal is set); auto: "
                                "wide4, the fastest measured for both", "str", choices=("auto",) + tuple(TRAVERSALS)),
             "any_traversal": Param(None, "any-hit traversal; None: as traversal", "str",
@@ -83,6 +98,12 @@ class BvhAccel(Accel):
         for b in BUILDERS:
             for t in TRAVERSALS:
                 out.append((f"{b}-{t}", {"builder": b, "traversal": t}))
+        # the bottom-up builder and the reinsertion feed the same layout: one binary traversal (the
+        # stackless walk reads every skip index) and the 4-wide one cover their trees
+        for t in ("stackless", "wide4"):
+            out.append((f"ploc-{t}", {"builder": "ploc", "traversal": t}))
+        out.append(("ploc-reinsert", {"builder": "ploc", "reinsert_passes": 2}))
+        out.append(("binned_sah-reinsert-ordered", {"reinsert_passes": 2, "traversal": "ordered"}))
         return out
 
     def planes(self):
@@ -129,10 +150,16 @@ class BvhAccel(Accel):
                    + 2 * NODE_BYTES + 4 + 36 + 8)  # the kept nodes, order, triangles; sizes, dfs
         if self.keeps_wide():
             per_tri += 2 * WIDE_NODE_BYTES + 16 + 2 * 52  # wide nodes (<= interior binary nodes) and a copy; scratch
+        if self.param("builder") in BOTTOM_UP or self.param("reinsert_passes") > 0:
+            per_tri += (2 * 44 + 4  # the pointer tree (2n nodes: box, children, parent, leaf range), plist
+                        + 16 + 2 * 4 + 5 * 4  # Morton keys and values; cluster lists; per-pass flags and scans
+                        + 2 * (4 * 4 + 4)  # emit: order, stack, counts, leaf flags, costs per node
+                        + 2 * NODE_BYTES + 4  # the emitted nodes before the exact copy; the order
+                        + 2 * (16 + 8))  # reinsertion: sort keys and values, heap, per node
         return per_tri * n
 
     def _modules(self):
-        return [K]
+        return [K, KD] if self.param("builder") in BOTTOM_UP else [K]
 
     def _traversal(self, name, auto):
         t = self.param(name)
@@ -159,6 +186,8 @@ class BvhAccel(Accel):
         max_depth = self.param("max_depth")
         ratio = float(self.param("cost_ratio"))
         sweep_levels = self.param("sweep_levels") if builder == "sweep_sah" else 0
+        reinsert_passes = self.param("reinsert_passes")
+        self._builder_stats = {}
         nlists = 1 if builder == "binned_sah" else 3
         slices = self.param("slices") or (1 if dev.is_cpu else 4)
         # one list on one slice: the partition also bins the children (one pass per level)
@@ -221,141 +250,152 @@ class BvhAccel(Accel):
         launch("prim_bounds", K.prim_bounds, n, [verts, A["tri_lo"], A["tri_hi"], A["cent"], A["n_lo"], A["n_hi"],
                                                  A["n_clo"], A["n_chi"]])
 
-        # --- primitive lists: one in any order (binned), or one per axis sorted by centroid
-        lists = wp.empty(nlists * n, dtype=int, device=dev)
-        other = wp.empty(nlists * n, dtype=int, device=dev)
-        bufs = [lists, other]  # level L reads bufs[L % 2] and writes bufs[(L + 1) % 2]
-        if nlists == 1:
-            launch("lists", K.iota, n, [lists])
+        ct = None  # the pointer tree of the bottom-up builder or of the reinsertion
+        if builder in BOTTOM_UP:
+            ct, ct_root, ct_num = self._ploc_tree(A, launch, timed)
         else:
-            keys = wp.empty(2 * n, dtype=float, device=dev)
-            vals = wp.empty(2 * n, dtype=int, device=dev)
-            for axis in range(3):
-                launch("sort", K.centroid_keys, n, [A["cent"], axis, keys, vals])
-                timed("sort", wp.utils.radix_sort_pairs, keys, vals, n)
-                launch("sort", K.copy_int, n, [vals, lists, axis * n])
-            del keys, vals
-        slo = wp.empty(nlists * n, dtype=wp.vec3, device=dev)
-        shi = wp.empty(nlists * n, dtype=wp.vec3, device=dev)
-        launch("lists", K.gather_slots, nlists * n, [lists, A["tri_lo"], A["tri_hi"], slo, shi])
-        other_lo = wp.empty(nlists * n, dtype=wp.vec3, device=dev)
-        other_hi = wp.empty(nlists * n, dtype=wp.vec3, device=dev)
-        side = wp.zeros(n if nlists == 3 else 1, dtype=int, device=dev)  # per-prim side, three lists only
-        right_area = wp.empty(3 * n, dtype=float, device=dev) if sweep_levels > 0 else None
-
-        # per-level scratch, sized for the widest level (<= n nodes)
-        cap = max(1, n)
-        e_cost = wp.empty(cap, dtype=float, device=dev)
-        e_axis = wp.empty(cap, dtype=int, device=dev)
-        e_nleft = wp.empty(cap, dtype=int, device=dev)
-        e_bin = wp.empty(cap, dtype=int, device=dev)
-        e_box = wp.empty(4 * cap, dtype=wp.vec3, device=dev)  # per node: left lo, hi, right lo, hi
-        E = [e_cost, e_axis, e_nleft, e_bin, e_box]
-        s_rule = wp.empty(cap, dtype=int, device=dev)
-        s_axis = wp.empty(cap, dtype=int, device=dev)
-        s_nleft = wp.empty(cap, dtype=int, device=dev)
-        s_bin = wp.empty(cap, dtype=int, device=dev)
-        do_split = wp.empty(cap + 1, dtype=int, device=dev)
-        child_off = wp.empty(cap + 1, dtype=int, device=dev)
-        child_off_host = child_off.numpy() if dev.is_cpu else None
-        slice_left = wp.empty(cap * slices + 1, dtype=int, device=dev) if slices > 1 else None
-        slice_off = wp.empty(cap * slices + 1, dtype=int, device=dev) if slices > 1 else do_split  # unread
-        levels = []  # (begin, end) of each level's nodes
-        lb, le = 0, 1
-        level = 0
-        while lb < le:
-            levels.append((lb, le))
-            m = le - lb
-            if level < sweep_levels:
-                launch("eval", K.eval_sweep, m, [lb, n, A["n_start"], A["n_count"], slo, shi, right_area] + E)
-                bin_rule = 0
-            elif builder == "median":
-                launch("eval", K.eval_median, m, [lb, n, A["n_start"], A["n_count"], A["n_clo"], A["n_chi"], slo,
-                                                  shi] + E)
-                bin_rule = 0
-            elif not fused or level == 0:
-                launch("eval", K.eval_binned, m, [lb, nbins, max_leaf, ratio, A["n_start"], A["n_count"],
-                                                  A["n_clo"], A["n_chi"], slo, shi] + E)
-                bin_rule = 1
+            # --- primitive lists: one in any order (binned), or one per axis sorted by centroid
+            lists = wp.empty(nlists * n, dtype=int, device=dev)
+            other = wp.empty(nlists * n, dtype=int, device=dev)
+            bufs = [lists, other]  # level L reads bufs[L % 2] and writes bufs[(L + 1) % 2]
+            if nlists == 1:
+                launch("lists", K.iota, n, [lists])
             else:
-                bin_rule = 1  # evaluated by the previous level's partition_binned
+                keys = wp.empty(2 * n, dtype=float, device=dev)
+                vals = wp.empty(2 * n, dtype=int, device=dev)
+                for axis in range(3):
+                    launch("sort", K.centroid_keys, n, [A["cent"], axis, keys, vals])
+                    timed("sort", wp.utils.radix_sort_pairs, keys, vals, n)
+                    launch("sort", K.copy_int, n, [vals, lists, axis * n])
+                del keys, vals
+            slo = wp.empty(nlists * n, dtype=wp.vec3, device=dev)
+            shi = wp.empty(nlists * n, dtype=wp.vec3, device=dev)
+            launch("lists", K.gather_slots, nlists * n, [lists, A["tri_lo"], A["tri_hi"], slo, shi])
+            other_lo = wp.empty(nlists * n, dtype=wp.vec3, device=dev)
+            other_hi = wp.empty(nlists * n, dtype=wp.vec3, device=dev)
+            side = wp.zeros(n if nlists == 3 else 1, dtype=int, device=dev)  # per-prim side, three lists only
+            right_area = wp.empty(3 * n, dtype=float, device=dev) if sweep_levels > 0 else None
+
+            # per-level scratch, sized for the widest level (<= n nodes)
+            cap = max(1, n)
+            e_cost = wp.empty(cap, dtype=float, device=dev)
+            e_axis = wp.empty(cap, dtype=int, device=dev)
+            e_nleft = wp.empty(cap, dtype=int, device=dev)
+            e_bin = wp.empty(cap, dtype=int, device=dev)
+            e_box = wp.empty(4 * cap, dtype=wp.vec3, device=dev)  # per node: left lo, hi, right lo, hi
+            E = [e_cost, e_axis, e_nleft, e_bin, e_box]
+            s_rule = wp.empty(cap, dtype=int, device=dev)
+            s_axis = wp.empty(cap, dtype=int, device=dev)
+            s_nleft = wp.empty(cap, dtype=int, device=dev)
+            s_bin = wp.empty(cap, dtype=int, device=dev)
+            do_split = wp.empty(cap + 1, dtype=int, device=dev)
+            child_off = wp.empty(cap + 1, dtype=int, device=dev)
+            child_off_host = child_off.numpy() if dev.is_cpu else None
+            slice_left = wp.empty(cap * slices + 1, dtype=int, device=dev) if slices > 1 else None
+            slice_off = wp.empty(cap * slices + 1, dtype=int, device=dev) if slices > 1 else do_split  # unread
+            levels = []  # (begin, end) of each level's nodes
+            lb, le = 0, 1
+            level = 0
+            while lb < le:
+                levels.append((lb, le))
+                m = le - lb
+                if level < sweep_levels:
+                    launch("eval", K.eval_sweep, m, [lb, n, A["n_start"], A["n_count"], slo, shi, right_area] + E)
+                    bin_rule = 0
+                elif builder == "median":
+                    launch("eval", K.eval_median, m, [lb, n, A["n_start"], A["n_count"], A["n_clo"], A["n_chi"], slo,
+                                                      shi] + E)
+                    bin_rule = 0
+                elif not fused or level == 0:
+                    launch("eval", K.eval_binned, m, [lb, nbins, max_leaf, ratio, A["n_start"], A["n_count"],
+                                                      A["n_clo"], A["n_chi"], slo, shi] + E)
+                    bin_rule = 1
+                else:
+                    bin_rule = 1  # evaluated by the previous level's partition_binned
+                if dev.is_cpu:
+                    # one thread anyway: split, scan and emit in one launch (launch overhead per level)
+                    replay("split", K.split_level_serial, 1, [lb, le, m, level, max_depth, max_leaf, ratio, bin_rule,
+                                                              nlists, A["n_start"], A["n_count"], A["n_child"], A["n_lo"],
+                                                              A["n_hi"], A["n_clo"], A["n_chi"], e_cost, e_axis, e_nleft,
+                                                              e_bin, e_box, s_rule, s_axis, s_nleft, s_bin, do_split,
+                                                              child_off], (0, 1, 2, 3, 7))
+                    nsplit = int(child_off_host[m])  # a view of the CPU array: no copy
+                else:
+                    replay("split", K.split_nodes, m, [lb, m, level, max_depth, max_leaf, ratio, bin_rule, nlists,
+                                                       A["n_count"], A["n_lo"], A["n_hi"], A["n_clo"], A["n_chi"],
+                                                       e_cost, e_axis, e_nleft, e_bin, s_rule, s_axis, s_nleft, s_bin,
+                                                       do_split], (0, 1, 2, 6))
+                    timed("split", wp.utils.array_scan, do_split[:m + 1], child_off[:m + 1], inclusive=False)
+                    nsplit = int(child_off[m:m + 1].numpy()[0])
+                    replay("split", K.emit_children, m, [lb, le, A["n_start"], A["n_count"], A["n_child"], A["n_lo"],
+                                                         A["n_hi"], A["n_clo"], A["n_chi"], do_split, child_off, s_rule,
+                                                         s_nleft, e_box], (0, 1))
+                if nsplit == 0:
+                    break
+                ms = m * slices
+                inline_side = 1 if nlists == 1 else 0
+                if not inline_side:
+                    launch("partition", K.mark_sides, ms, [lb, n, nbins, slices, A["n_start"], A["n_count"],
+                                                           A["n_clo"], A["n_chi"], s_rule, s_axis, s_nleft, s_bin,
+                                                           lists, slo, shi, side])
+                if fused:
+                    replay("partition", K.partition_binned, m, [lb, nbins, max_leaf, ratio, A["n_start"], A["n_count"],
+                                                                A["n_child"], A["n_lo"], A["n_hi"], A["n_clo"],
+                                                                A["n_chi"], s_rule, s_axis, s_nleft, s_bin, child_off,
+                                                                lists, slo, shi, other, other_lo, other_hi] + E,
+                           (0,), parity=level % 2)
+                for li in range(0 if fused else nlists):
+                    base = li * n
+                    if slices > 1:
+                        launch("partition", K.count_left, ms, [lb, base, nbins, slices, inline_side, A["n_start"],
+                                                               A["n_count"], A["n_clo"], A["n_chi"], s_rule, s_axis,
+                                                               s_nleft, s_bin, lists, slo, shi, side, slice_left])
+                        timed("partition", wp.utils.array_scan, slice_left[:ms], slice_off[:ms], inclusive=False)
+                    launch("partition", K.scatter_sides, ms, [lb, base, nbins, slices, inline_side, A["n_start"],
+                                                              A["n_count"], A["n_child"], A["n_clo"], A["n_chi"], s_rule,
+                                                              s_axis, s_nleft, s_bin, slice_off, lists, slo, shi, side,
+                                                              other, other_lo, other_hi, A["n_lo"], A["n_hi"]])
+                if slices > 1 and not fused:
+                    launch("partition", K.halve_bounds, m, [lb, s_rule, A["n_child"], A["n_start"], A["n_count"],
+                                                            other_lo, other_hi, A["n_lo"], A["n_hi"], A["n_clo"],
+                                                            A["n_chi"]])
+                lists, other = other, lists
+                slo, other_lo = other_lo, slo
+                shi, other_hi = other_hi, shi
+                lb, le = le, le + 2 * nsplit
+                level += 1
+
+            num_nodes = levels[-1][1]
+            depth = len(levels) - 1
+            # the ordered traversal pushes at most one entry per level below the root
+            if depth > max_depth or depth > int(K.STACK_SIZE):
+                raise ValueError(f"bvh: depth {depth} exceeds max_depth {max_depth} (builder bug)")
+
+            # --- depth-first order: subtree sizes bottom-up, offsets top-down, then scatter
+            size = wp.empty(num_nodes, dtype=int, device=dev)
+            dfs = wp.zeros(num_nodes, dtype=int, device=dev)
+            nodes = wp.empty(num_nodes, dtype=K.BvhNode, device=dev)
+            order = wp.empty(n, dtype=int, device=dev)
             if dev.is_cpu:
-                # one thread anyway: split, scan and emit in one launch (launch overhead per level)
-                replay("split", K.split_level_serial, 1, [lb, le, m, level, max_depth, max_leaf, ratio, bin_rule,
-                                                          nlists, A["n_start"], A["n_count"], A["n_child"], A["n_lo"],
-                                                          A["n_hi"], A["n_clo"], A["n_chi"], e_cost, e_axis, e_nleft,
-                                                          e_bin, e_box, s_rule, s_axis, s_nleft, s_bin, do_split,
-                                                          child_off], (0, 1, 2, 3, 7))
-                nsplit = int(child_off_host[m])  # a view of the CPU array: no copy
+                # one thread anyway: all levels in one launch (two launches per level before)
+                level_end = wp.array([le for _, le in levels], dtype=int, device=dev)
+                launch("dfs", K.dfs_serial, 1, [num_nodes, level_end, A["n_child"], size, A["n_lo"], A["n_hi"],
+                                                A["n_start"], A["n_count"], dfs, bufs[0], bufs[1], nodes, order])
             else:
-                replay("split", K.split_nodes, m, [lb, m, level, max_depth, max_leaf, ratio, bin_rule, nlists,
-                                                   A["n_count"], A["n_lo"], A["n_hi"], A["n_clo"], A["n_chi"],
-                                                   e_cost, e_axis, e_nleft, e_bin, s_rule, s_axis, s_nleft, s_bin,
-                                                   do_split], (0, 1, 2, 6))
-                timed("split", wp.utils.array_scan, do_split[:m + 1], child_off[:m + 1], inclusive=False)
-                nsplit = int(child_off[m:m + 1].numpy()[0])
-                replay("split", K.emit_children, m, [lb, le, A["n_start"], A["n_count"], A["n_child"], A["n_lo"],
-                                                     A["n_hi"], A["n_clo"], A["n_chi"], do_split, child_off, s_rule,
-                                                     s_nleft, e_box], (0, 1))
-            if nsplit == 0:
-                break
-            ms = m * slices
-            inline_side = 1 if nlists == 1 else 0
-            if not inline_side:
-                launch("partition", K.mark_sides, ms, [lb, n, nbins, slices, A["n_start"], A["n_count"],
-                                                       A["n_clo"], A["n_chi"], s_rule, s_axis, s_nleft, s_bin,
-                                                       lists, slo, shi, side])
-            if fused:
-                replay("partition", K.partition_binned, m, [lb, nbins, max_leaf, ratio, A["n_start"], A["n_count"],
-                                                            A["n_child"], A["n_lo"], A["n_hi"], A["n_clo"],
-                                                            A["n_chi"], s_rule, s_axis, s_nleft, s_bin, child_off,
-                                                            lists, slo, shi, other, other_lo, other_hi] + E,
-                       (0,), parity=level % 2)
-            for li in range(0 if fused else nlists):
-                base = li * n
-                if slices > 1:
-                    launch("partition", K.count_left, ms, [lb, base, nbins, slices, inline_side, A["n_start"],
-                                                           A["n_count"], A["n_clo"], A["n_chi"], s_rule, s_axis,
-                                                           s_nleft, s_bin, lists, slo, shi, side, slice_left])
-                    timed("partition", wp.utils.array_scan, slice_left[:ms], slice_off[:ms], inclusive=False)
-                launch("partition", K.scatter_sides, ms, [lb, base, nbins, slices, inline_side, A["n_start"],
-                                                          A["n_count"], A["n_child"], A["n_clo"], A["n_chi"], s_rule,
-                                                          s_axis, s_nleft, s_bin, slice_off, lists, slo, shi, side,
-                                                          other, other_lo, other_hi, A["n_lo"], A["n_hi"]])
-            if slices > 1 and not fused:
-                launch("partition", K.halve_bounds, m, [lb, s_rule, A["n_child"], A["n_start"], A["n_count"],
-                                                        other_lo, other_hi, A["n_lo"], A["n_hi"], A["n_clo"],
-                                                        A["n_chi"]])
-            lists, other = other, lists
-            slo, other_lo = other_lo, slo
-            shi, other_hi = other_hi, shi
-            lb, le = le, le + 2 * nsplit
-            level += 1
-
-        num_nodes = levels[-1][1]
-        depth = len(levels) - 1
-        # the ordered traversal pushes at most one entry per level below the root
-        if depth > max_depth or depth > int(K.STACK_SIZE):
-            raise ValueError(f"bvh: depth {depth} exceeds max_depth {max_depth} (builder bug)")
-
-        # --- depth-first order: subtree sizes bottom-up, offsets top-down, then scatter
-        size = wp.empty(num_nodes, dtype=int, device=dev)
-        dfs = wp.zeros(num_nodes, dtype=int, device=dev)
-        nodes = wp.empty(num_nodes, dtype=K.BvhNode, device=dev)
-        order = wp.empty(n, dtype=int, device=dev)
-        if dev.is_cpu:
-            # one thread anyway: all levels in one launch (two launches per level before)
-            level_end = wp.array([le for _, le in levels], dtype=int, device=dev)
-            launch("dfs", K.dfs_serial, 1, [num_nodes, level_end, A["n_child"], size, A["n_lo"], A["n_hi"],
-                                            A["n_start"], A["n_count"], dfs, bufs[0], bufs[1], nodes, order])
-        else:
-            for lb, le in reversed(levels):
-                replay("dfs", K.subtree_sizes, le - lb, [lb, A["n_child"], size], (0,))
-            for level, (lb, le) in enumerate(levels):
-                replay("dfs", K.emit_level, le - lb, [lb, A["n_child"], size, A["n_lo"], A["n_hi"], A["n_start"],
-                                                      A["n_count"], dfs, bufs[level % 2], nodes, order], (0,),
-                       parity=level % 2)
-        del bufs, lists, other
+                for lb, le in reversed(levels):
+                    replay("dfs", K.subtree_sizes, le - lb, [lb, A["n_child"], size], (0,))
+                for level, (lb, le) in enumerate(levels):
+                    replay("dfs", K.emit_level, le - lb, [lb, A["n_child"], size, A["n_lo"], A["n_hi"], A["n_start"],
+                                                          A["n_count"], dfs, bufs[level % 2], nodes, order], (0,),
+                           parity=level % 2)
+            del bufs, lists, other
+        if reinsert_passes > 0 and ct is None:
+            ct, ct_root, ct_num = self._cluster_tree_of(nodes, order, num_nodes, launch, timed)
+        if reinsert_passes > 0:
+            self._reinsert(ct, ct_root, ct_num, launch, timed)
+        if ct is not None:
+            nodes, order, num_nodes, depth = self._emit_tree(ct, ct_root, ct_num, A, launch, timed)
+            del ct
 
         # --- triangles in leaf order (one copy, in the layout of triangle_test)
         src = timed("reorder", self.triangles)
@@ -442,6 +482,8 @@ class BvhAccel(Accel):
             "pass_seconds": passes,
             "build_passes_seconds": passes_total,
             "node_bytes": NODE_BYTES,
+            "reinsert_passes": reinsert_passes,
+            **self._builder_stats,
         })
         if wide_info is not None:
             self.stats.update({
@@ -463,6 +505,121 @@ class BvhAccel(Accel):
             self.stats["binary_nodes_kept"] = False
         else:
             self.stats["binary_nodes_kept"] = True
+
+    # ---------------------------------------------------------------- bottom-up build, reinsertion
+    def ploc_iteration_cap(self) -> int:
+        """ploc_max_iterations, None resolved: a multiple of log2(n), the passes PLOC needs when each
+        merges a fixed fraction of the clusters (the cap only binds on pathological inputs)."""
+        cap = self.param("ploc_max_iterations")
+        if cap is None:
+            cap = 8 * max(1, math.ceil(math.log2(max(2, self.scene.num_triangles)))) + 32
+        return cap
+
+    def _pointer_tree(self, num, plist):
+        dev = self.device
+        ct = K.ClusterTree()
+        ct.lo = wp.empty(num, dtype=wp.vec3, device=dev)
+        ct.hi = wp.empty(num, dtype=wp.vec3, device=dev)
+        for name in ("left", "right", "parent", "first", "count"):
+            setattr(ct, name, wp.empty(num, dtype=int, device=dev))
+        ct.plist = plist
+        return ct
+
+    def _ploc_tree(self, A, launch, timed):
+        """PLOC: Morton-sorted leaves, then passes of nearest neighbour (within ploc_radius positions),
+        merge of mutual pairs and compaction (two scans), until one cluster is left; the host reads the
+        cluster count after each pass. Returns (pointer tree, root (1-element array), its nodes)."""
+        dev, n = self.device, self.scene.num_triangles
+        radius = self.param("ploc_radius")
+        cap = self.ploc_iteration_cap()
+        keys = wp.empty(2 * n, dtype=int, device=dev)
+        vals = wp.empty(2 * n, dtype=int, device=dev)
+        verts = self.scene.tri_verts_array(dev)
+        launch("morton", KD.morton_codes, n, [verts, A["n_clo"], A["n_chi"], keys, vals])
+        timed("morton", wp.utils.radix_sort_pairs, keys, vals, n)
+        num = 2 * n - 1
+        ct = self._pointer_tree(num, wp.empty(n, dtype=int, device=dev))
+        clusters = wp.empty(n, dtype=int, device=dev)
+        other = wp.empty(n, dtype=int, device=dev)
+        launch("ploc", K.ploc_leaves, n, [vals, A["tri_lo"], A["tri_hi"], ct, clusters])
+        del keys, vals
+        nn, merge, keep, merge_end, keep_end = (wp.empty(n, dtype=int, device=dev) for _ in range(5))
+        m, base, it, pair, paired = n, n, 0, 0, 0
+        while m > 1:
+            if it >= cap:
+                pair = 1
+            if it >= cap + 64:  # pairing halves the clusters: 32 passes would do
+                raise RuntimeError(f"bvh: ploc did not finish in {it} passes (builder bug)")
+            launch("ploc", K.ploc_nearest, m, [m, radius, pair, clusters, ct, nn])
+            launch("ploc", K.ploc_flags, m, [nn, merge, keep])
+            timed("ploc", wp.utils.array_scan, merge[:m], merge_end[:m], inclusive=True)
+            timed("ploc", wp.utils.array_scan, keep[:m], keep_end[:m], inclusive=True)
+            launch("ploc", K.ploc_merge, m, [base, clusters, nn, merge, merge_end, keep, keep_end, ct, other])
+            left = int(keep_end[m - 1:m].numpy()[0])
+            paired += pair
+            if left == m:  # no mutual pair (only non-finite surfaces can do that): pair off by position
+                pair = 1
+            base += m - left
+            m = left
+            clusters, other = other, clusters
+            it += 1
+        if base != num:
+            raise RuntimeError(f"bvh: ploc made {base} nodes, not {num} (builder bug)")
+        self._builder_stats.update({"ploc_iterations": it, "ploc_paired_iterations": paired,
+                                    "ploc_radius": radius, "ploc_max_iterations": cap})
+        return ct, wp.clone(clusters[0:1]), num
+
+    def _cluster_tree_of(self, nodes, order, num_nodes, launch, timed):
+        """A top-down build's depth-first nodes as a pointer tree (for the reinsertion)."""
+        ct = self._pointer_tree(num_nodes, order)
+        launch("reinsert", K.clusters_from_nodes, num_nodes, [nodes, ct])
+        self._builder_stats["sah_cost_before_reinsert"] = self._binary_sah(nodes, num_nodes)
+        return ct, wp.zeros(1, dtype=int, device=self.device), num_nodes
+
+    def _binary_sah(self, nodes, num_nodes):
+        sah = wp.zeros(1, dtype=float, device=self.device)
+        hist = wp.zeros(self.param("max_leaf_size") + 1, dtype=int, device=self.device)
+        wp.launch(K.tree_stats, num_nodes, [nodes, float(self.param("cost_ratio")), sah, hist], device=self.device)
+        return float(sah.numpy()[0])
+
+    def _reinsert(self, ct, root, num, launch, timed):
+        """reinsert_passes passes: the nodes by inefficiency (a parallel key pass and a sort), then the
+        worst reinsert_batch of them taken out and put back at their best place (one thread)."""
+        dev = self.device
+        batch = min(num, max(1, math.ceil(self.param("reinsert_batch") * num)))
+        keys = wp.empty(2 * num, dtype=float, device=dev)
+        vals = wp.empty(2 * num, dtype=int, device=dev)
+        hn = wp.empty(num + 1, dtype=int, device=dev)
+        hk = wp.empty(num + 1, dtype=float, device=dev)
+        moved = wp.zeros(1, dtype=int, device=dev)
+        for _ in range(self.param("reinsert_passes")):
+            launch("reinsert", K.reinsert_keys, num, [ct, keys, vals])
+            timed("reinsert", wp.utils.radix_sort_pairs, keys, vals, num)
+            launch("reinsert", K.reinsert_serial, 1, [ct, root, vals, batch, hn, hk, moved])
+        self._builder_stats.update({"reinsert_batch_nodes": batch, "reinsert_moved": int(moved.numpy()[0])})
+
+    def _emit_tree(self, ct, root, num, A, launch, timed):
+        """The pointer tree in the depth-first layout (leaves merged by the SAH, depth bounded by
+        max_depth): (nodes, order, node count, depth)."""
+        dev, n = self.device, self.scene.num_triangles
+        max_depth = self.param("max_depth")
+        pre, stack, cnt, leafwin = (wp.empty(num, dtype=int, device=dev) for _ in range(4))
+        cost = wp.empty(num, dtype=float, device=dev)
+        estack = wp.empty(2 * max_depth + 4, dtype=wp.vec4i, device=dev)
+        wide = wp.empty(2 * n - 1, dtype=K.BvhNode, device=dev)
+        order = wp.empty(n, dtype=int, device=dev)
+        info = wp.zeros(3, dtype=int, device=dev)
+        launch("emit", K.emit_cluster_tree, 1, [root, num, ct, self.param("max_leaf_size"),
+                                                float(self.param("cost_ratio")), max_depth, A["tri_lo"],
+                                                A["tri_hi"], pre, stack, cnt, cost, leafwin, estack, wide, order,
+                                                info])
+        num_nodes, depth, overflow = (int(x) for x in info.numpy())
+        if overflow or depth > max_depth or num_nodes > 2 * n - 1:
+            raise RuntimeError(f"bvh: emitting the tree failed ({num_nodes} nodes, depth {depth}, "
+                               f"overflow {overflow}; builder bug)")
+        nodes = wp.empty(num_nodes, dtype=K.BvhNode, device=dev)
+        launch("emit", K.copy_nodes, num_nodes, [wide, nodes])
+        return nodes, order, num_nodes, depth
 
     # ---------------------------------------------------------------- refit
     @classmethod

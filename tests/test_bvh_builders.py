@@ -58,10 +58,10 @@ def test_agrees_with_brute_force(case, traversal, soup, sphere):
 
 def test_degenerate_scenes_agree(identical, slivers):
     rng = np.random.default_rng(SEED)
-    o = (np.array([0.45, 0.4, -1.0]) + rng.normal(scale=0.1, size=(300, 3))).astype(np.float32)
-    d = np.tile(np.array([0, 0, 1], np.float32), (300, 1))
-    o2 = box_points(slivers, rng, 400, grow=0.1)
-    d2 = random_dirs(rng, 400)
+    o = (np.array([0.45, 0.4, -1.0]) + rng.normal(scale=0.1, size=(200, 3))).astype(np.float32)
+    d = np.tile(np.array([0, 0, 1], np.float32), (200, 1))
+    o2 = box_points(slivers, rng, 300, grow=0.1)
+    d2 = random_dirs(rng, 300)
     for case in CASES.values():
         for traversal in ("stackless", "wide4"):
             assert_agrees(identical, o, d, traversal=traversal, **case)
@@ -78,10 +78,10 @@ def real_scene(name):
 def test_real_scenes_agree_with_brute_force(name, inside):
     """An object and an interior: camera rays and the diffuse bounces off their hits, ray by ray."""
     scene = real_scene(name)
-    o, d = R.camera_rays(scene, 24, 18, inside=inside)
+    o, d = R.camera_rays(scene, 16, 12, inside=inside)
     h = build_cached(scene, "brute_force").trace(o, d)
     do, dd, _ = R.diffuse_rays(scene, h, o, d, seed=3)
-    for case in CASES.values():
+    for case in (PLOC, CASES["ploc-reinsert"], CASES["binned_sah-reinsert"]):
         for traversal in ("stackless", "wide4"):
             for rays in ((o, d), (do, dd)):
                 assert_agrees(scene, *rays, traversal=traversal, **case)

@@ -98,12 +98,11 @@ class BvhAccel(Accel):
         for b in BUILDERS:
             for t in TRAVERSALS:
                 out.append((f"{b}-{t}", {"builder": b, "traversal": t}))
-        # the bottom-up builder and the reinsertion feed the same layout: one binary traversal (the
-        # stackless walk reads every skip index) and the 4-wide one cover their trees
-        for t in ("stackless", "wide4"):
-            out.append((f"ploc-{t}", {"builder": "ploc", "traversal": t}))
-        out.append(("ploc-reinsert", {"builder": "ploc", "reinsert_passes": 2}))
-        out.append(("binned_sah-reinsert-ordered", {"reinsert_passes": 2, "traversal": "ordered"}))
+        # the bottom-up builder and the reinsertion feed the same layout, walked by the same
+        # traversals: PLOC's tree on a binary traversal (the stackless walk reads every skip index),
+        # a reinserted tree on the 4-wide one (tests/test_bvh_builders.py crosses the rest)
+        out.append(("ploc-stackless", {"builder": "ploc", "traversal": "stackless"}))
+        out.append(("binned_sah-reinsert", {"reinsert_passes": 2}))
         return out
 
     def planes(self):

@@ -187,15 +187,11 @@ class BvhAccel(Accel):
         slices = self.param("slices") or (1 if dev.is_cpu else 4)
         # one list on one slice: the partition also bins the children (one pass per level)
         fused = builder == "binned_sah" and slices == 1
-        passes = {}
+        passes = self.stats["pass_seconds"]
 
         def timed(name, fn, *a, **kw):
-            t = time.perf_counter()
-            out = fn(*a, **kw)
-            if not dev.is_cpu:
-                wp.synchronize_device(dev)
-            passes[name] = passes.get(name, 0.0) + time.perf_counter() - t
-            return out
+            with self.timed_pass(name):
+                return fn(*a, **kw)
 
         def launch(name, kernel, dim, args):
             timed(name, wp.launch, kernel, dim, args, device=dev)
@@ -205,19 +201,16 @@ class BvhAccel(Accel):
         recorded = {}
 
         def replay(name, kernel, dim, args, vary, parity=0):
-            t = time.perf_counter()
-            cmd = recorded.get((kernel, parity))
-            if cmd is None:
-                cmd = wp.launch(kernel, dim, args, device=dev, record_cmd=True)
-                recorded[(kernel, parity)] = cmd
-            else:
-                for i in vary:
-                    cmd.set_param_at_index(i, args[i])
-                cmd.set_dim(dim)
-            cmd.launch()
-            if not dev.is_cpu:
-                wp.synchronize_device(dev)
-            passes[name] = passes.get(name, 0.0) + time.perf_counter() - t
+            with self.timed_pass(name):
+                cmd = recorded.get((kernel, parity))
+                if cmd is None:
+                    cmd = wp.launch(kernel, dim, args, device=dev, record_cmd=True)
+                    recorded[(kernel, parity)] = cmd
+                else:
+                    for i in vary:
+                        cmd.set_param_at_index(i, args[i])
+                    cmd.set_dim(dim)
+                cmd.launch()
 
         max_nodes = max(1, 2 * n - 1)
         verts = self.scene.tri_verts_array(dev)
@@ -454,14 +447,13 @@ class BvhAccel(Accel):
         passes_total = sum(passes.values())
 
         # --- stats (after the build passes; kept out of pass_seconds' build total)
-        t0 = time.perf_counter()
-        sah = wp.zeros(1, dtype=float, device=dev)
-        hist = wp.zeros(max_leaf + 1, dtype=int, device=dev)
-        wp.launch(K.tree_stats, num_nodes, [nodes, ratio, sah, hist], device=dev)
-        hist = hist.numpy()
-        leaves = int(hist.sum())
-        sizes = np.arange(len(hist))
-        passes["stats"] = time.perf_counter() - t0
+        with self.timed_pass("stats"):
+            sah = wp.zeros(1, dtype=float, device=dev)
+            hist = wp.zeros(max_leaf + 1, dtype=int, device=dev)
+            wp.launch(K.tree_stats, num_nodes, [nodes, ratio, sah, hist], device=dev)
+            hist = hist.numpy()
+            leaves = int(hist.sum())
+            sizes = np.arange(len(hist))
         self.stats.update({
             "builder": builder,
             "traversal": self._traversal("traversal", AUTO_CLOSEST),
@@ -474,7 +466,6 @@ class BvhAccel(Accel):
             "leaf_size_hist": {int(s): int(c) for s, c in zip(sizes, hist) if c},
             "mean_leaf_size": float((sizes * hist).sum() / max(1, leaves)),
             "max_leaf_size": int(sizes[hist > 0].max()) if leaves else 0,
-            "pass_seconds": passes,
             "build_passes_seconds": passes_total,
             "node_bytes": NODE_BYTES,
             "reinsert_passes": reinsert_passes,

@@ -35,7 +35,7 @@ a kd-tree, the children overlap, so a hit in the near child does not end the sea
 
 import warp as wp
 
-from .geometry import INF, Hit, Ray, Triangles, direction_scale, empty_hit, make_ray, ray_box, ray_valid, test_prim
+from .geometry import INF, Hit, Ray, Triangles, empty_hit, ray_box, ray_queries, ray_valid, test_prim
 from .bvh import longest_axis
 from .kdtree import PAD_ABS, PAD_REL, bin_of, box_area, plane_recips
 
@@ -497,28 +497,5 @@ def bih_traverse(h: Bih, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hi
     return best
 
 
-@wp.func
-def bih_query_prescaled(h: Bih, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, any_hit: int) -> Hit:
-    """For a direction whose largest component is in [1, 2) (the trace kernel scales first)."""
-    return bih_traverse(h, make_ray(o, d), tmin, tmax, any_hit)
-
-
-@wp.func
-def bih_query(h: Bih, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, any_hit: int) -> Hit:
-    """Any direction length: scaled exactly by a power of two first (geometry.direction_scale), as
-    the trace kernel does, so user kernels get the same results as accel.trace."""
-    s = direction_scale(d)
-    r = bih_query_prescaled(h, o, d * s, tmin / s, tmax / s, any_hit)
-    r.t = r.t * s
-    return r
-
-
-@wp.func
-def bih_closest_hit(h: Bih, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return bih_query(h, o, d, tmin, tmax, 0)
-
-
-@wp.func
-def bih_any_hit(h: Bih, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return bih_query(h, o, d, tmin, tmax, 1)
-
+# the in-kernel queries: any direction length, and the pair for the trace kernel's prescaled directions
+bih_closest_hit, bih_any_hit, bih_closest_prescaled, bih_any_prescaled = ray_queries(bih_traverse, Bih)

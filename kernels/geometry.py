@@ -456,3 +456,38 @@ def grid_box(origin: wp.vec3, cell_size: wp.vec3, lo: wp.vec3i, hi: wp.vec3i):
 def triangle_vertex(verts: wp.array(dtype=wp.vec3), prim: int, k: int) -> wp.vec3:
     """Vertex k of triangle prim in the scene's flat per-triangle layout (3 vec3 per triangle)."""
     return verts[prim * 3 + k]
+
+
+def ray_queries(traverse, handle_type):
+    """The four in-kernel queries of a structure whose traversal is ``traverse(h, ray, tmin, tmax,
+    any_hit) -> Hit``: (closest_hit, any_hit, closest_prescaled, any_prescaled), each
+    ``(h: handle_type, o, d, tmin, tmax) -> Hit``. closest_hit/any_hit take any direction length: d is
+    scaled by an exact power of two first (direction_scale: max |d| in [1, 2)), the interval by its
+    inverse and t back, exactly, so a user kernel's unscaled direction gives the result accel.trace
+    gives and a direction like (0, 0, 1e-30) is not mistaken for a zero one. The prescaled pair is for
+    directions the library's trace kernel has scaled already."""
+
+    @wp.func
+    def scaled(h: handle_type, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, any_hit: int) -> Hit:
+        s = direction_scale(d)
+        r = traverse(h, make_ray(o, d * s), tmin / s, tmax / s, any_hit)
+        r.t = r.t * s
+        return r
+
+    @wp.func
+    def closest_hit(h: handle_type, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+        return scaled(h, o, d, tmin, tmax, 0)
+
+    @wp.func
+    def any_hit(h: handle_type, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+        return scaled(h, o, d, tmin, tmax, 1)
+
+    @wp.func
+    def closest_prescaled(h: handle_type, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+        return traverse(h, make_ray(o, d), tmin, tmax, 0)
+
+    @wp.func
+    def any_prescaled(h: handle_type, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+        return traverse(h, make_ray(o, d), tmin, tmax, 1)
+
+    return closest_hit, any_hit, closest_prescaled, any_prescaled

@@ -19,7 +19,7 @@ unique cells (head flags -> scan: M) -> slot of each cell -> sort cells by slot 
 
 import warp as wp
 
-from .geometry import Hit, Ray, Triangles, direction_scale, empty_hit, make_ray, ray_valid
+from .geometry import Hit, Ray, Triangles, empty_hit, ray_queries, ray_valid
 from .grid import all_triangles, fat_walk_next, grid_walk_begin, refs_hit, walk_result
 
 wp.set_module_options({"enable_backward": False})
@@ -235,20 +235,5 @@ def hashed_grid_query(g: HashedGrid, ray: Ray, tmin: float, tmax: float, any_hit
     return walk_result(best_t, best_u, best_v, best_p, cost, tests, capped | wp.where(w.steps >= w.max_steps, 1, 0))
 
 
-@wp.func
-def hashed_grid_scaled(g: HashedGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, any_hit: int) -> Hit:
-    """The query on d rescaled by an exact power of two (geometry.direction_scale) and t scaled back."""
-    s = direction_scale(d)
-    h = hashed_grid_query(g, make_ray(o, d * s), tmin / s, tmax / s, any_hit)
-    h.t = h.t * s
-    return h
-
-
-@wp.func
-def hashed_grid_closest_hit(g: HashedGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return hashed_grid_scaled(g, o, d, tmin, tmax, 0)
-
-
-@wp.func
-def hashed_grid_any_hit(g: HashedGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return hashed_grid_scaled(g, o, d, tmin, tmax, 1)
+# the in-kernel queries: any direction length, and the pair for the trace kernel's prescaled directions
+hashed_grid_closest_hit, hashed_grid_any_hit, hashed_grid_closest_prescaled, hashed_grid_any_prescaled = ray_queries(hashed_grid_query, HashedGrid)

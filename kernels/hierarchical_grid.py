@@ -23,7 +23,7 @@ per layer, finest layer first, each clipped to the best t so far (any-hit: stop 
 
 import warp as wp
 
-from .geometry import INF, Hit, Ray, direction_scale, empty_hit, make_ray, ray_valid
+from .geometry import INF, Hit, Ray, empty_hit, ray_queries, ray_valid
 from .grid import padded_box, cleary_resolution, tri_bounds
 from .uniform_grid import UniformGrid, uniform_grid_query
 
@@ -289,21 +289,5 @@ def hierarchical_grid_query(g: HierarchicalGrid, ray: Ray, tmin: float, tmax: fl
     return best
 
 
-@wp.func
-def hierarchical_grid_scaled(g: HierarchicalGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float,
-                             any_hit: int) -> Hit:
-    """The query on d rescaled by an exact power of two (geometry.direction_scale), t scaled back."""
-    s = direction_scale(d)
-    h = hierarchical_grid_query(g, make_ray(o, d * s), tmin / s, tmax / s, any_hit)
-    h.t = h.t * s
-    return h
-
-
-@wp.func
-def hierarchical_grid_closest_hit(g: HierarchicalGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return hierarchical_grid_scaled(g, o, d, tmin, tmax, 0)
-
-
-@wp.func
-def hierarchical_grid_any_hit(g: HierarchicalGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return hierarchical_grid_scaled(g, o, d, tmin, tmax, 1)
+# the in-kernel queries: any direction length, and the pair for the trace kernel's prescaled directions
+hierarchical_grid_closest_hit, hierarchical_grid_any_hit, hierarchical_grid_closest_prescaled, hierarchical_grid_any_prescaled = ray_queries(hierarchical_grid_query, HierarchicalGrid)

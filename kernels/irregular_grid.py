@@ -15,8 +15,8 @@ import warp as wp
 # build and traversal only: no adjoints (halves the compile time of this module)
 wp.set_module_options({"enable_backward": False})
 
-from .geometry import (INF, Hit, Ray, Triangles, direction_scale, empty_hit, grid_box, grid_plane, intersect_triangle,
-                       make_ray, ray_box, ray_valid, triangle_box_overlap)
+from .geometry import (INF, Hit, Ray, Triangles, empty_hit, grid_box, grid_plane, intersect_triangle, ray_box,
+                       ray_queries, ray_valid, triangle_box_overlap)
 from .grid import (FatAxis, all_triangles, cleary_resolution, fat_block_next, fat_drop_rears, fat_enter, fat_front_time,
                    fat_hold, fat_next_event, fat_radius, fat_rear_time, fat_unpend, fat_walk_start, sweep_too_wide,
                    tri_bounds, tri_cells, walk_result)
@@ -1230,23 +1230,5 @@ def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float
     return walk_result(best_t, best_u, best_v, best_p, cost, tests, wp.where(steps >= grid.max_steps, 1, 0))
 
 
-@wp.func
-def irregular_grid_scaled(g: IrregularGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, any_hit: int) -> Hit:
-    """The query on d rescaled by an exact power of two (max |d| in [1, 2); geometry.direction_scale)
-    and t scaled back: bit-identical for ordinary directions, and a direction like (0, 0, 1e-30) from
-    a user kernel is not mistaken for a zero one. (The library's trace kernel rescales already; then
-    the scale is 1.)"""
-    s = direction_scale(d)
-    h = irregular_grid_query(g, make_ray(o, d * s), tmin / s, tmax / s, any_hit)
-    h.t = h.t * s
-    return h
-
-
-@wp.func
-def irregular_grid_closest_hit(g: IrregularGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return irregular_grid_scaled(g, o, d, tmin, tmax, 0)
-
-
-@wp.func
-def irregular_grid_any_hit(g: IrregularGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return irregular_grid_scaled(g, o, d, tmin, tmax, 1)
+# the in-kernel queries: any direction length, and the pair for the trace kernel's prescaled directions
+irregular_grid_closest_hit, irregular_grid_any_hit, irregular_grid_closest_prescaled, irregular_grid_any_prescaled = ray_queries(irregular_grid_query, IrregularGrid)

@@ -33,10 +33,9 @@ from .geometry import (
     Hit,
     Ray,
     Triangles,
-    direction_scale,
     empty_hit,
-    make_ray,
     ray_box,
+    ray_queries,
     ray_valid,
     test_prim,
     triangle_box_overlap,
@@ -1084,76 +1083,15 @@ def kdtree_restart(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) 
 
 
 @wp.func
-def kdtree_query_prescaled(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, any_hit: int) -> Hit:
-    """The query for a direction whose largest component is already in [1, 2) or which is otherwise
-    safe (the library's trace kernel scales every direction by an exact power of two first)."""
-    ray = make_ray(o, d)
+def kdtree_traverse(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
+    """The traversal h.traversal names, chosen at run time (the kind's class-level default queries);
+    a built tree's accel.query_funcs / trace_funcs compile its own one in (QUERIES)."""
     if h.traversal == 0:
         return kdtree_stack(h, ray, tmin, tmax, any_hit)
     return kdtree_restart(h, ray, tmin, tmax, any_hit)
 
 
-@wp.func
-def kdtree_query(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, any_hit: int) -> Hit:
-    """Any direction length: d is first scaled by an exact power of two so that max |d| is in [1, 2)
-    (geometry.direction_scale); t and the interval scale back exactly, so a user kernel's unscaled
-    direction gives the same result as accel.trace (components below 1e-30 of the largest are then
-    truly negligible next to the traversal pad, whatever their sign)."""
-    s = direction_scale(d)
-    r = kdtree_query_prescaled(h, o, d * s, tmin / s, tmax / s, any_hit)
-    r.t = r.t * s
-    return r
-
-
-@wp.func
-def kdtree_closest_hit(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return kdtree_query(h, o, d, tmin, tmax, 0)
-
-
-@wp.func
-def kdtree_any_hit(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return kdtree_query(h, o, d, tmin, tmax, 1)
-
-
-# the library's trace kernel has scaled the direction already (accel.make_trace_kernel)
-@wp.func
-def kdtree_closest_hit_prescaled(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return kdtree_query_prescaled(h, o, d, tmin, tmax, 0)
-
-
-@wp.func
-def kdtree_any_hit_prescaled(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return kdtree_query_prescaled(h, o, d, tmin, tmax, 1)
-
-
-def specialized_queries(traverse):
-    """(closest, any, closest_prescaled, any_prescaled) with one traversal compiled in instead of the
-    runtime switch on h.traversal: what a built tree's accel.query_funcs / trace_funcs give."""
-
-    @wp.func
-    def query(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, any_hit: int) -> Hit:
-        s = direction_scale(d)  # as kdtree_query
-        r = traverse(h, make_ray(o, d * s), tmin / s, tmax / s, any_hit)
-        r.t = r.t * s
-        return r
-
-    @wp.func
-    def closest(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-        return query(h, o, d, tmin, tmax, 0)
-
-    @wp.func
-    def anyq(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-        return query(h, o, d, tmin, tmax, 1)
-
-    @wp.func
-    def closest_prescaled(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-        return traverse(h, make_ray(o, d), tmin, tmax, 0)
-
-    @wp.func
-    def any_prescaled(h: KdTree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-        return traverse(h, make_ray(o, d), tmin, tmax, 1)
-
-    return closest, anyq, closest_prescaled, any_prescaled
-
-
-QUERIES = {0: specialized_queries(kdtree_stack), 1: specialized_queries(kdtree_restart)}
+# any direction length, and the pair for the trace kernel's prescaled directions (geometry.ray_queries)
+kdtree_closest_hit, kdtree_any_hit, kdtree_closest_hit_prescaled, kdtree_any_hit_prescaled = ray_queries(
+    kdtree_traverse, KdTree)
+QUERIES = {0: ray_queries(kdtree_stack, KdTree), 1: ray_queries(kdtree_restart, KdTree)}

@@ -44,7 +44,7 @@ import warp as wp
 # like the trace kernels)
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
-from .geometry import INF, Hit, Ray, Triangles, direction_scale, empty_hit, grid_plane, make_ray, ray_valid, test_prim
+from .geometry import INF, Hit, Ray, Triangles, empty_hit, grid_plane, ray_queries, ray_valid, test_prim
 from .geometry import triangle_box_overlap
 from .grid import all_triangles, fat_radius
 from .kdtree import plane_recips
@@ -465,21 +465,5 @@ def octree_traverse(h: Octree, ray: Ray, tmin: float, tmax: float, any_hit: int)
     return best
 
 
-@wp.func
-def octree_query(h: Octree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, any_hit: int) -> Hit:
-    """Any direction length: d is scaled by an exact power of two first (geometry.direction_scale;
-    the library's trace kernel has done so already, then the scale is 1)."""
-    s = direction_scale(d)
-    r = octree_traverse(h, make_ray(o, d * s), tmin / s, tmax / s, any_hit)
-    r.t = r.t * s
-    return r
-
-
-@wp.func
-def octree_closest_hit(h: Octree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return octree_query(h, o, d, tmin, tmax, 0)
-
-
-@wp.func
-def octree_any_hit(h: Octree, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return octree_query(h, o, d, tmin, tmax, 1)
+# the in-kernel queries: any direction length, and the pair for the trace kernel's prescaled directions
+octree_closest_hit, octree_any_hit, octree_closest_prescaled, octree_any_prescaled = ray_queries(octree_traverse, Octree)

@@ -9,8 +9,8 @@ leaf_offsets (L + 1 ints, CSR) give each leaf's range in refs (primitive ids, as
 
 import warp as wp
 
-from .geometry import (Hit, Ray, Triangles, direction_scale, empty_hit, grid_box, grid_plane, intersect_triangle,
-                       make_ray, ray_box, ray_valid, triangle_box_overlap)
+from .geometry import (Hit, Ray, Triangles, empty_hit, grid_box, grid_plane, intersect_triangle, ray_box, ray_queries,
+                       ray_valid, triangle_box_overlap)
 from .grid import (all_triangles, cleary_resolution, fat_radius, fat_walk_next, fat_walk_start, sweep_too_wide,
                    tri_cells, walk_result)
 
@@ -296,23 +296,5 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
     return walk_result(best_t, best_u, best_v, best_p, cost, tests, capped)
 
 
-@wp.func
-def two_level_grid_scaled(g: TwoLevelGridHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, any_hit: int) -> Hit:
-    """The query on d rescaled by an exact power of two (max |d| in [1, 2); geometry.direction_scale)
-    and t scaled back: bit-identical for ordinary directions, and a direction like (0, 0, 1e-30) from
-    a user kernel is not mistaken for a zero one. (The library's trace kernel rescales already; then
-    the scale is 1.)"""
-    s = direction_scale(d)
-    h = two_level_grid_query(g, make_ray(o, d * s), tmin / s, tmax / s, any_hit)
-    h.t = h.t * s
-    return h
-
-
-@wp.func
-def two_level_grid_closest_hit(g: TwoLevelGridHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return two_level_grid_scaled(g, o, d, tmin, tmax, 0)
-
-
-@wp.func
-def two_level_grid_any_hit(g: TwoLevelGridHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return two_level_grid_scaled(g, o, d, tmin, tmax, 1)
+# the in-kernel queries: any direction length, and the pair for the trace kernel's prescaled directions
+two_level_grid_closest_hit, two_level_grid_any_hit, two_level_grid_closest_prescaled, two_level_grid_any_prescaled = ray_queries(two_level_grid_query, TwoLevelGridHandle)

@@ -14,7 +14,7 @@ the search (design note 3.2).
 
 import warp as wp
 
-from .geometry import INF, Hit, Ray, Triangles, direction_scale, empty_hit, intersect_triangle, make_ray, ray_valid
+from .geometry import INF, Hit, Ray, Triangles, empty_hit, intersect_triangle, ray_queries, ray_valid
 from .distance_field import jump_time, walk_next_or_jump
 from .grid import all_triangles, grid_walk_begin, walk_result
 
@@ -121,23 +121,5 @@ def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_h
     return walk_result(best_t, best_u, best_v, best_p, cost, tests, wp.where(w.steps >= w.max_steps, 1, 0))
 
 
-@wp.func
-def uniform_grid_scaled(g: UniformGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, any_hit: int) -> Hit:
-    """The query on d rescaled by an exact power of two (max |d| in [1, 2); geometry.direction_scale)
-    and t scaled back: bit-identical for ordinary directions, and a direction like (0, 0, 1e-30) from
-    a user kernel is not mistaken for a zero one. (The library's trace kernel rescales already; then
-    the scale is 1.)"""
-    s = direction_scale(d)
-    h = uniform_grid_query(g, make_ray(o, d * s), tmin / s, tmax / s, any_hit)
-    h.t = h.t * s
-    return h
-
-
-@wp.func
-def uniform_grid_closest_hit(g: UniformGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return uniform_grid_scaled(g, o, d, tmin, tmax, 0)
-
-
-@wp.func
-def uniform_grid_any_hit(g: UniformGrid, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return uniform_grid_scaled(g, o, d, tmin, tmax, 1)
+# the in-kernel queries: any direction length, and the pair for the trace kernel's prescaled directions
+uniform_grid_closest_hit, uniform_grid_any_hit, uniform_grid_closest_prescaled, uniform_grid_any_prescaled = ray_queries(uniform_grid_query, UniformGrid)

@@ -171,3 +171,32 @@ def warp_grid_planes(origin, size, idx):
     out = wp.empty(len(idx), dtype=float)
     wp.launch(_grid_planes_kernel, len(idx), [float(origin), float(size), wp.array(idx, dtype=int), out])
     return out.numpy()
+
+
+# ---------------------------------------------------------------------------- shared ray helpers
+def random_dirs(rng, n):
+    """n unit directions, uniform on the sphere (float32)."""
+    d = rng.normal(size=(n, 3))
+    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+
+
+def unit(d):
+    """Rows of d normalised in float64, returned as float32."""
+    d = np.asarray(d, np.float64)
+    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+
+
+def box_points(scene, rng, n, grow=0.0, min_extent=0.0):
+    """n points uniform in the scene box grown by ``grow`` of its extent per side (each extent at least
+    min_extent, so flat scenes get a thickness)."""
+    lo, hi = scene.bounds
+    ext = np.maximum(hi - lo, min_extent)
+    return (lo - grow * ext + rng.random((n, 3)) * ext * (1 + 2 * grow)).astype(np.float32)
+
+
+def soup_scene(n=40, size=0.4, seed=0):
+    """n random triangles of about ``size`` around centres in the unit cube."""
+    rng = np.random.default_rng(seed)
+    c = rng.random((n, 1, 3))
+    v = (c + (rng.random((n, 3, 3)) - 0.5) * size).reshape(-1, 3)
+    return wa.Scene(v.astype(np.float32), np.arange(3 * n).reshape(-1, 3))

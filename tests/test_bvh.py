@@ -11,23 +11,12 @@ import warp_accel as wa
 from warp_accel.scenes.procedural import make_scene
 from warp_accel.kernels import bvh as K
 
-from conftest import build_cached
+from conftest import box_points, build_cached, random_dirs
 
 BUILDERS = ["binned_sah", "sweep_sah", "median"]
 TRAVERSALS = ["stackless", "ordered", "heap", "wide4"]
 BINARY = {"traversal": "ordered"}  # a build that keeps the binary nodes (and only those)
 SEED = 11
-
-
-def random_dirs(rng, n):
-    d = rng.normal(size=(n, 3))
-    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
-
-
-def box_points(scene, rng, n, grow=0.0):
-    lo, hi = scene.bounds
-    ext = hi - lo
-    return (lo - grow * ext + rng.random((n, 3)) * ext * (1 + 2 * grow)).astype(np.float32)
 
 
 def node_arrays(accel):

@@ -9,7 +9,7 @@ import pytest
 import warp_accel as wa
 from warp_accel.scenes.procedural import make_scene, with_degenerates
 
-from conftest import ALL_KINDS, check_against
+from conftest import ALL_KINDS, box_points, check_against, random_dirs
 
 RNG_SEED = 7
 
@@ -23,17 +23,6 @@ def assert_clean(cmp, kind, record_property=None):
             print(f"warp_mesh confirmed errors: {cmp.ours_wrong} rays {cmp.ours_wrong_rays[:10]}")
         return
     assert cmp.ours_wrong == 0, f"{kind}: oracle-confirmed errors on rays {cmp.ours_wrong_rays[:10]}: {cmp}"
-
-
-def random_dirs(rng, n):
-    d = rng.normal(size=(n, 3))
-    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
-
-
-def box_points(scene, rng, n, grow=0.0):
-    lo, hi = scene.bounds
-    ext = hi - lo
-    return (lo - grow * ext + rng.random((n, 3)) * ext * (1 + 2 * grow)).astype(np.float32)
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,8 @@ from warp_accel.kernels.hashed_grid import HashedGrid, hashed_grid_any_hit, hash
 from warp_accel.params import BudgetError
 from warp_accel.scenes.procedural import make_scene
 
-from conftest import assert_finds_what_its_test_finds, warp_grid_planes
+import conftest
+from conftest import assert_finds_what_its_test_finds, unit, warp_grid_planes
 
 KIND = "hashed_grid"
 SEED = 23
@@ -20,21 +21,11 @@ HASHES = ("fnv1", "multiplicative")
 
 
 def soup_scene(n=40, size=0.4, seed=SEED):
-    rng = np.random.default_rng(seed)
-    c = rng.random((n, 1, 3))
-    v = (c + (rng.random((n, 3, 3)) - 0.5) * size).reshape(-1, 3)
-    return wa.Scene(v.astype(np.float32), np.arange(3 * n).reshape(-1, 3))
-
-
-def unit(d):
-    d = np.asarray(d, np.float64)
-    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+    return conftest.soup_scene(n, size, seed)
 
 
 def box_points(scene, rng, n, grow=0.1):
-    lo, hi = scene.bounds
-    ext = hi - lo
-    return (lo - grow * ext + rng.random((n, 3)) * ext * (1 + 2 * grow)).astype(np.float32)
+    return conftest.box_points(scene, rng, n, grow)
 
 
 def fnv1_slot(x, y, z, bits):

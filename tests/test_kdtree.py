@@ -10,7 +10,8 @@ from warp_accel.scenes.procedural import make_scene
 from warp_accel.kernels import kdtree as K
 from warp_accel.kernels.geometry import Hit  # noqa: F401  (the user kernel's return type)
 
-from conftest import build_cached, check_against
+import conftest
+from conftest import build_cached, check_against, random_dirs
 
 TRAVERSALS = ["stack", "restart"]
 RNG_SEED = 11
@@ -43,15 +44,8 @@ def tri_box_overlap_np(tv, lo, hi, shrink=1e-5):
     return ok
 
 
-def random_dirs(rng, n):
-    d = rng.normal(size=(n, 3))
-    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
-
-
 def box_points(scene, rng, n, grow=0.1):
-    lo, hi = scene.bounds
-    ext = np.maximum(hi - lo, 1e-3)
-    return (lo - grow * ext + rng.random((n, 3)) * ext * (1 + 2 * grow)).astype(np.float32)
+    return conftest.box_points(scene, rng, n, grow, min_extent=1e-3)
 
 
 def check(scene, o, d, traversal, any_hit=False, tmin=0.0, tmax=np.inf, **params):

@@ -19,7 +19,7 @@ import warp_accel as wa
 from warp_accel.scenes.procedural import box_mesh, icosphere
 
 from conftest import assert_finds_what_its_test_finds as assert_exact
-from conftest import STRUCTURE_KINDS, build_cached, kind_variants
+from conftest import STRUCTURE_KINDS, build_cached, kind_variants, random_dirs
 
 # brute force is the reference here (it is judged by the float64 oracle in test_hard_cases.py)
 VARIANTS = kind_variants([k for k in STRUCTURE_KINDS if k != "brute_force"])
@@ -32,11 +32,6 @@ def scene_of(v, f, name):
 
 def watertight(params):
     return params.get("triangle_test", "watertight") == "watertight"
-
-
-def unit_dirs(rng, n):
-    d = rng.normal(size=(n, 3))
-    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
 
 
 # ------------------------------------------------------------------------------------------ scenes
@@ -168,7 +163,7 @@ def plane_rays(scene, planes, rng, per_axis=32, n_per_plane=8):
                 q = np.asarray(planes[b], np.float32)
                 if b != a and len(q):
                     o[b::4, b] = rng.choice(q, len(o[b::4]))
-            d = unit_dirs(rng, n_per_plane)
+            d = random_dirs(rng, n_per_plane)
             d[: n_per_plane // 2, a] = 0.0  # half of them lie in the plane
             d[0] = 0.0
             d[0, (a + 1) % 3] = 1.0
@@ -282,7 +277,7 @@ def test_closed_sphere_far_from_origin(kind, params, far_sphere):
     v = far_sphere.vertices.astype(np.float64)
     f = far_sphere.faces
     c = np.array([1000.0, -2000.0, 500.0])
-    targets = np.concatenate([v, 0.5 * (v[f[:, 0]] + v[f[:, 1]])[:600], c + unit_dirs(rng, 600)])
+    targets = np.concatenate([v, 0.5 * (v[f[:, 0]] + v[f[:, 1]])[:600], c + random_dirs(rng, 600)])
     o = np.repeat(c[None], len(targets), 0).astype(np.float32)
     d = (targets - o).astype(np.float32)
     hits = assert_exact(far_sphere, kind, params, o, d)
@@ -300,7 +295,7 @@ def test_small_dense_object_from_far(kind, params, distance, tiny_sphere):
     pick = rng.integers(0, len(tv), 1000)
     w = rng.dirichlet([1.0, 1.0, 1.0], 1000)
     target = np.einsum("ij,ijk->ik", w, tv[pick])
-    o = unit_dirs(rng, 1000).astype(np.float64) * distance
+    o = random_dirs(rng, 1000).astype(np.float64) * distance
     o = o.astype(np.float32)
     d = (target - o.astype(np.float64)).astype(np.float32)
     hits = assert_exact(tiny_sphere, kind, params, o, d, label=f"distance {distance:g}")
@@ -314,7 +309,7 @@ def test_direction_lengths(kind, params, interval_scene, closed_box):
     the length (power-of-two scales: bit-identical t / scale), and |d| = 1e-30 rays are not misses."""
     rng = np.random.default_rng(9)
     o = rng.uniform(-2.5, 2.5, (200, 3)).astype(np.float32)
-    d = unit_dirs(rng, 200)
+    d = random_dirs(rng, 200)
     d[:40, 0] = 0.0
     base = assert_exact(interval_scene, kind, params, o, d)
     for k in (-100, -60, -20, 20, 60, 100):
@@ -338,7 +333,7 @@ def test_interval_ends_at_the_hit(kind, params, interval_scene, single_triangle)
     tmin == tmax finds nothing; the reported t always satisfies tmin <= t < tmax."""
     rng = np.random.default_rng(4)
     o = rng.uniform(-3, 3, (400, 3)).astype(np.float32)
-    d = unit_dirs(rng, 400)
+    d = random_dirs(rng, 400)
     ref = build_cached(interval_scene, "brute_force", "cpu",
                        triangle_test=params.get("triangle_test", "watertight")).trace(o, d)
     m = ref.hit
@@ -366,7 +361,7 @@ def test_warp_mesh_honours_the_interval_exactly(interval_scene):
     its own hit distances (issue 9, bug 6: tmin was applied by moving the origin)."""
     rng = np.random.default_rng(6)
     o = rng.uniform(-3, 3, (1500, 3)).astype(np.float32)
-    d = unit_dirs(rng, 1500)
+    d = random_dirs(rng, 1500)
     wm = build_cached(interval_scene, "warp_mesh", "cpu")
     bf = build_cached(interval_scene, "brute_force", "cpu")
     ref = wm.trace(o, d)

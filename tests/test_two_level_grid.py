@@ -10,14 +10,9 @@ from warp_accel import rays
 from warp_accel.kernels import two_level_grid as K
 from warp_accel.scenes.procedural import make_scene
 
-from conftest import check_against
+from conftest import check_against, random_dirs
 
 KIND = "two_level_grid"
-
-
-def random_dirs(rng, n):
-    d = rng.normal(size=(n, 3))
-    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
 
 
 def tri_soup(seed, n, size=0.3):

@@ -10,26 +10,18 @@ import warp_accel as wa
 from warp_accel.kernels.uniform_grid import UniformGrid, uniform_grid_any_hit, uniform_grid_closest_hit
 from warp_accel.scenes.procedural import make_scene
 
+import conftest
+
 SEED = 11
 KIND = "uniform_grid"
 
 
 def soup_scene(n=40, size=0.4, seed=SEED):
-    rng = np.random.default_rng(seed)
-    c = rng.random((n, 1, 3))
-    v = (c + (rng.random((n, 3, 3)) - 0.5) * size).reshape(-1, 3)
-    return wa.Scene(v.astype(np.float32), np.arange(3 * n).reshape(-1, 3))
-
-
-def unit(d):
-    d = np.asarray(d, np.float64)
-    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+    return conftest.soup_scene(n, size, seed)
 
 
 def box_points(scene, rng, n, grow=0.1):
-    lo, hi = scene.bounds
-    ext = hi - lo
-    return (lo - grow * ext + rng.random((n, 3)) * ext * (1 + 2 * grow)).astype(np.float32)
+    return conftest.box_points(scene, rng, n, grow)
 
 
 def grid_arrays(g):
@@ -361,7 +353,7 @@ def test_user_kernel_calls_in_kernel_query():
 # interval ends at the hit must give exactly what brute force with the same triangle test gives
 # (conftest.assert_finds_what_its_test_finds: same hit/miss, same closest t, oracle-judged excuses).
 
-from conftest import assert_finds_what_its_test_finds, build_cached, warp_grid_planes  # noqa: E402,F401
+from conftest import assert_finds_what_its_test_finds, build_cached, unit, warp_grid_planes
 
 def test_issue9_declared_planes_are_bit_exact():
     """planes() returns exactly what the traversal computes: grid_plane(lo, cell_size, i), all i."""

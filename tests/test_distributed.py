@@ -305,7 +305,7 @@ def test_bad_views_batches_and_parameters(client, scene, tmp_path):
     with pytest.raises(RuntimeError, match=r"batch 'nan' failed on the cluster.*ValueError.*ray 2: a direction"):
         wd.trace_batches(client, scene, KIND, {"nan": (o, bad)}, retries=1, progress=False)
     with pytest.raises(ValueError, match="unknown structure kind"):
-        wd.trace_views(client, scene, "octree", [v], progress=False)
+        wd.trace_views(client, scene, "no_such_kind", [v], progress=False)
     with pytest.raises(TypeError, match="unknown parameters"):
         wd.trace_views(client, scene, KIND, [v], params={"leaf": 3}, progress=False)
     with pytest.raises(ValueError, match="unknown fields"):

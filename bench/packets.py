@@ -197,7 +197,10 @@ def geomean(xs):
 
 
 def markdown(result):
-    lines = [f"One host thread, {result['width']}x{result['height']} pixels, {result['views']} views per scene "
+    lines = ["```", result["command"], "```", "",
+             f"Device `{result['device']}`, Warp {result['warp']}, commit {result['commit']}"
+             f"{' (uncommitted changes)' if result.get('commit_dirty') else ''}, {result['date']}. "
+             f"One host thread, {result['width']}x{result['height']} pixels, {result['views']} views per scene "
              f"(seed {result['seed']}), median of {result['repeats']}; load average at start "
              f"{result['loadavg'][0]:.2f} (2 cores shared: timings are under load, ratios are from one run).", "",
              "| scene | rays | method | MRay/s | × per-ray | visits or fetches / ray | boxes / ray | tests / ray | "
@@ -248,7 +251,10 @@ def main(argv=None):
     args = ap.parse_args(argv)
     dev = wp.get_device(args.device)
     wp.load_module(P._kernels(), device=dev)
-    result = {"width": args.width, "height": args.height, "views": args.views, "repeats": args.repeats,
+    result = {"command": "python bench/packets.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+              "warp": wp.config.version, "commit": B.git_commit(), "commit_dirty": B.git_dirty(),
+              "date": time.strftime("%Y-%m-%d %H:%M"),
+              "width": args.width, "height": args.height, "views": args.views, "repeats": args.repeats,
               "seed": args.seed, "device": str(dev), "loadavg": list(os.getloadavg()), "scenes": []}
     for spec in args.scenes:
         result["scenes"].append(bench_scene(spec, args, dev))

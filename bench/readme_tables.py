@@ -27,6 +27,7 @@ SECTIONS = {
     "queries": ("docs/queries.json", "queries", lambda m, d: m.markdown(d)),
     "distributed": ("docs/distributed.json", "dask_views", lambda m, d: m.markdown(d)),
     "instances": ("docs/instances.json", "instances", lambda m, d: m.markdown(d)),
+    "packets": ("docs/packets.json", "packets", lambda m, d: m.markdown(d)),
 }
 def _no_title(md):
     """A standalone report's markdown inside a README section: its top-level title dropped."""

@@ -86,13 +86,14 @@ def make_hits(**fields):
     return wa.Hits(**({k: v for k, v in fields.items() if k in known} if known else fields))
 
 
-def variants_for(kind, with_variants):
+def variants_for(kind, with_variants, only=None):
     """(label, params) rows of one kind: the variants the kind declares (Accel.variants(), the same
-    list the robustness suite runs) plus the fast triangle test."""
+    list the robustness suite runs) plus the fast triangle test; with ``only`` (labels) the default
+    and those of them the kind has."""
     if not with_variants or kind == "warp_mesh":
         return [("default", {})]
-    rows = list(wa.accel._REGISTRY[kind].variants())
-    return rows + [("fast tri test", {"triangle_test": "fast"})]
+    rows = list(wa.accel._REGISTRY[kind].variants()) + [("fast tri test", {"triangle_test": "fast"})]
+    return [r for r in rows if only is None or r[0] == "default" or r[0] in only]
 
 
 class RaySet:
@@ -200,7 +201,7 @@ def bench_scene(scene, args, device, inside):
     panels = []
     oracle = wa.Oracle(scene)
     for kind in kinds:
-        for label, params in variants_for(kind, args.variants):
+        for label, params in variants_for(kind, args.variants, args.only):
             log(f"  {kind} [{label}] ...")
             row, panel = bench_variant(scene, kind, label, params, ray_sets, modes, refs, oracle, args, device)
             rows.append(row)
@@ -542,14 +543,14 @@ def aggregate(per, ref_per, modes):
     return rays
 
 
-def row_specs(kinds, with_variants):
+def row_specs(kinds, with_variants, only=None):
     """(kind, label, params, role) in measuring order after the speed reference."""
     specs = []
     for kind in kinds:
         if kind == "warp_mesh":
             specs.append(("warp_mesh", "default", {}, "correctness reference"))
             continue
-        for label, params in variants_for(kind, with_variants):
+        for label, params in variants_for(kind, with_variants, only):
             specs.append((kind, label, params, None))
     return specs
 
@@ -599,7 +600,7 @@ def bench_scene_views(scene, args, device, embree):
     sp_tracer = AccelTracer(sp_accel)
     sp_per, _ = measure(sp_tracer, views, modes, args.repeats, scene, oracle)
     rows, panels = [], []
-    specs = row_specs(kinds, args.variants)
+    specs = row_specs(kinds, args.variants, args.only)
     for kind, label, params, role in specs:
         log(f"  {kind} [{label}] ...")
         try:
@@ -1039,6 +1040,8 @@ def parse_args(argv):
     ap.add_argument("--variants", dest="variants", action="store_true", default=None,
                     help="non-default variants too (default without --quick)")
     ap.add_argument("--no-variants", dest="variants", action="store_false")
+    ap.add_argument("--only", nargs="+", metavar="LABEL", help="with --variants: only these variant labels "
+                    "(and the default), e.g. ploc-stackless distance_field")
     ap.add_argument("--speed-ref", choices=("warp", "exact"), default="warp",
                     help="warp_mesh interval of the speed reference (default 'warp': Warp's own calls)")
     ap.add_argument("--no-embree", action="store_true", help="leave out the Embree peer row")
@@ -1095,7 +1098,7 @@ def main(argv=None, scenes=None):
         "resolution": [args.width, args.height], "repeats": args.repeats,
         "protocol": {"views": args.views, "seed": args.seed, "width": args.width, "height": args.height,
                      "fov_deg": FOV, "up": list(UP), "repeats": args.repeats, "build_repeats": args.build_repeats,
-                     "variants": args.variants, "quick": args.quick,
+                     "variants": args.variants, "only": args.only, "quick": args.quick,
                      "speed_reference": " ".join(f"{k}={v}" for k, v in speed_reference_params(args.speed_ref).items())
                      or "default", "correctness_reference": "warp_mesh default (interval exact)",
                      "classify_min_hit_fraction": CLASSIFY_MIN_HIT_FRACTION,

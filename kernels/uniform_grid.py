@@ -16,7 +16,7 @@ import warp as wp
 
 from .geometry import INF, Hit, Ray, Triangles, empty_hit, intersect_triangle, ray_queries, ray_valid
 from .distance_field import jump_time, walk_next_or_jump
-from .grid import all_triangles, grid_walk_begin, walk_result
+from .grid import all_triangles, fat_walk_next, grid_walk_begin, walk_result
 
 # direct-mapped mailbox: slot = prim & (MAILBOX_SIZE - 1); a power of two
 MAILBOX_SIZE = 8
@@ -36,7 +36,6 @@ class UniformGrid:
     max_steps: int  # loop bound: a DDA walk visits at most res.x + res.y + res.z - 2 cells (+ the jumps)
     mailbox: int
     dist: wp.array(dtype=wp.uint8)  # per cell its clearance (distance_field.py); empty when off
-    use_dist: int
 
 
 # ---------------------------------------------------------------- build kernels
@@ -56,70 +55,85 @@ def ranges_from_offsets(offsets: wp.array(dtype=int), ranges: wp.array(dtype=wp.
 
 
 # ---------------------------------------------------------------- traversal
-@wp.func
-def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
-    """Conservative 3D-DDA (grid.FatWalk): every cell that the cube of half-size rho swept along the
-    ray touches is visited once, in the order its leading face reaches them; the walk stops once the
-    next entry time is >= the best t. With the distance field an empty cell of clearance >= 2 makes
-    the walk jump over the empty cube around it (distance_field.py)."""
-    best = empty_hit()
-    if not ray_valid(ray) or not (tmin <= tmax):
-        return best
-    rx = g.res[0]
-    state, w, rho, t_exit = grid_walk_begin(g.lo, g.cell_size, g.inv_cell_size, g.res, ray, tmin, tmax,
-                                            wp.vec3i(1, rx, rx * g.res[1]), g.max_steps)
-    if state == 0:
-        return best
-    if state == 1:
-        return all_triangles(g.tris, ray, tmin, tmax, any_hit)
+def make_uniform_grid_query(distance_field: bool):
+    """The traversal with or without the distance field's jumps, chosen at compile time: a run-time
+    switch cost the plain walk 5-13 % (measured on the bunny, Sponza and the birch)."""
 
-    use_dist = g.use_dist
-    best_t = tmax
-    best_p = int(-1)
-    best_u = float(0.0)
-    best_v = float(0.0)
-    cost = int(0)
-    tests = int(0)
-    use_mb = g.mailbox
-    mb = mailbox_vec(-1)
-    ranges = g.ranges
-    refs = g.refs
-    tris = g.tris
-    go = bool(True)
-    while go:
-        r = ranges[w.c]
-        cost += 1
-        j = r[0]
-        e = r[1]
-        hit_any = bool(False)
-        while j < e:
-            prim = refs[j]
-            j += 1
-            if use_mb != 0:
-                slot = prim & MAILBOX_MASK
-                if mb[slot] == prim:
-                    continue
-                mb[slot] = prim
-            q = intersect_triangle(tris, ray, prim, tmin, best_t)
-            tests += 1
-            if q[0] < best_t:
-                best_t = q[0]
-                best_u = q[1]
-                best_v = q[2]
-                best_p = prim
-                if any_hit != 0:
-                    hit_any = True
-                    break
-        if hit_any:
-            break
-        tj = -INF
-        if use_dist != 0 and r[0] == r[1]:
-            tj = jump_time(g.dist, w, ray, rho)
-        w, go = walk_next_or_jump(w, best_t, tj, t_exit, g.lo, g.cell_size, g.inv_cell_size, g.res, ray, rho)
+    @wp.func
+    def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
+        """Conservative 3D-DDA (grid.FatWalk): every cell that the cube of half-size rho swept along the
+        ray touches is visited once, in the order its leading face reaches them; the walk stops once the
+        next entry time is >= the best t. With the distance field an empty cell of clearance >= 2 makes
+        the walk jump over the empty cube around it (distance_field.py)."""
+        best = empty_hit()
+        if not ray_valid(ray) or not (tmin <= tmax):
+            return best
+        rx = g.res[0]
+        state, w, rho, t_exit = grid_walk_begin(g.lo, g.cell_size, g.inv_cell_size, g.res, ray, tmin, tmax,
+                                                wp.vec3i(1, rx, rx * g.res[1]), g.max_steps)
+        if state == 0:
+            return best
+        if state == 1:
+            return all_triangles(g.tris, ray, tmin, tmax, any_hit)
 
-    # the walk's guard (never expected) reached: say so
-    return walk_result(best_t, best_u, best_v, best_p, cost, tests, wp.where(w.steps >= w.max_steps, 1, 0))
+        best_t = tmax
+        best_p = int(-1)
+        best_u = float(0.0)
+        best_v = float(0.0)
+        cost = int(0)
+        tests = int(0)
+        use_mb = g.mailbox
+        mb = mailbox_vec(-1)
+        ranges = g.ranges
+        refs = g.refs
+        tris = g.tris
+        go = bool(True)
+        while go:
+            r = ranges[w.c]
+            cost += 1
+            j = r[0]
+            e = r[1]
+            hit_any = bool(False)
+            while j < e:
+                prim = refs[j]
+                j += 1
+                if use_mb != 0:
+                    slot = prim & MAILBOX_MASK
+                    if mb[slot] == prim:
+                        continue
+                    mb[slot] = prim
+                q = intersect_triangle(tris, ray, prim, tmin, best_t)
+                tests += 1
+                if q[0] < best_t:
+                    best_t = q[0]
+                    best_u = q[1]
+                    best_v = q[2]
+                    best_p = prim
+                    if any_hit != 0:
+                        hit_any = True
+                        break
+            if hit_any:
+                break
+            if wp.static(distance_field):
+                tj = -INF
+                if r[0] == r[1]:
+                    tj = jump_time(g.dist, w, ray, rho)
+                w, go = walk_next_or_jump(w, best_t, tj, t_exit, g.lo, g.cell_size, g.inv_cell_size, g.res, ray,
+                                          rho)
+            else:
+                w, go = fat_walk_next(w, best_t)
+
+        # the walk's guard (never expected) reached: say so
+        return walk_result(best_t, best_u, best_v, best_p, cost, tests, wp.where(w.steps >= w.max_steps, 1, 0))
+
+    return uniform_grid_query
+
+
+uniform_grid_query = make_uniform_grid_query(False)
 
 
 # the in-kernel queries: any direction length, and the pair for the trace kernel's prescaled directions
-uniform_grid_closest_hit, uniform_grid_any_hit, uniform_grid_closest_prescaled, uniform_grid_any_prescaled = ray_queries(uniform_grid_query, UniformGrid)
+# (distance_field -> queries)
+QUERIES = {False: ray_queries(uniform_grid_query, UniformGrid),
+           True: ray_queries(make_uniform_grid_query(True), UniformGrid)}
+uniform_grid_closest_hit, uniform_grid_any_hit, uniform_grid_closest_prescaled, uniform_grid_any_prescaled = QUERIES[False]

@@ -76,7 +76,6 @@ def grid_handle(tris, ranges, refs, lo, size, inv_size, resv, mailbox, dist=None
         g.max_steps *= 2  # jumps count steps too (kernels/distance_field.walk_next_or_jump)
     g.mailbox = 1 if mailbox else 0
     g.dist = dist if dist is not None else wp.empty(0, dtype=wp.uint8, device=ranges.device)
-    g.use_dist = 0 if dist is None else 1
     return g
 
 
@@ -85,6 +84,13 @@ class UniformGridAccel(Accel):
     handle_type = K.UniformGrid
     closest_fn = K.uniform_grid_closest_hit
     any_fn = K.uniform_grid_any_hit
+
+    def trace_funcs(self):
+        """The distance field's jumps compiled in only where it was built (K.make_uniform_grid_query)."""
+        return K.QUERIES[bool(self.param("distance_field"))][2:]
+
+    def query_funcs(self):
+        return K.QUERIES[bool(self.param("distance_field"))][:2]
 
     @classmethod
     def schema(cls):

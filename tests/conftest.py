@@ -200,3 +200,50 @@ def soup_scene(n=40, size=0.4, seed=0):
     c = rng.random((n, 1, 3))
     v = (c + (rng.random((n, 3, 3)) - 0.5) * size).reshape(-1, 3)
     return wa.Scene(v.astype(np.float32), np.arange(3 * n).reshape(-1, 3))
+
+
+_user_kernels = {}
+
+
+def user_trace_kernel(handle_type, closest, anyhit):
+    """What a user writes: a kernel of their own module (Warp's default options) calling a structure's
+    closest-hit and any-hit @wp.func on its handle: (h, o, d, t, prim, occluded) per ray, interval
+    [0, 1e30)."""
+    key = (handle_type, closest, anyhit)
+    if key not in _user_kernels:
+
+        @wp.kernel(module="unique")
+        def shade(h: handle_type, o: wp.array(dtype=wp.vec3), d: wp.array(dtype=wp.vec3),
+                  t: wp.array(dtype=float), prim: wp.array(dtype=int), occluded: wp.array(dtype=int)):
+            i = wp.tid()
+            r = closest(h, o[i], d[i], 0.0, 1.0e30)
+            t[i] = r.t
+            prim[i] = r.prim
+            a = anyhit(h, o[i], d[i], 0.0, 1.0e30)
+            occluded[i] = wp.where(a.prim != -1, 1, 0)
+
+        _user_kernels[key] = shade
+    return _user_kernels[key]
+
+
+def run_user_kernel(accel, o, d, closest=None, anyhit=None):
+    """(t, prim, occluded) numpy from user_trace_kernel on accel's handle; the funcs default to
+    accel.query_funcs()."""
+    if closest is None:
+        closest, anyhit = accel.query_funcs()
+    n = len(o)
+    t, prim, occ = wp.empty(n, dtype=float), wp.empty(n, dtype=int), wp.empty(n, dtype=int)
+    wp.launch(user_trace_kernel(accel.handle_type, closest, anyhit), n,
+              [accel.handle, wp.array(o, dtype=wp.vec3), wp.array(d, dtype=wp.vec3), t, prim, occ])
+    return t.numpy(), prim.numpy(), occ.numpy()
+
+
+def assert_user_kernel_matches_trace(accel, o, d, closest=None, anyhit=None):
+    """A user kernel's closest and any-hit answers are bit-identical to accel.trace's; returns trace's
+    closest-hit result."""
+    t, prim, occ = run_user_kernel(accel, o, d, closest, anyhit)
+    ref = accel.trace(o, d, tmax=1.0e30)
+    np.testing.assert_array_equal(t, ref.t)
+    np.testing.assert_array_equal(prim, ref.prim)
+    np.testing.assert_array_equal(occ, (accel.trace(o, d, tmax=1.0e30, any_hit=True).prim >= 0).astype(int))
+    return ref

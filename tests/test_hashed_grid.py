@@ -5,10 +5,9 @@ budgets, and a user kernel calling the in-kernel query."""
 
 import numpy as np
 import pytest
-import warp as wp
 
 import warp_accel as wa
-from warp_accel.kernels.hashed_grid import HashedGrid, hashed_grid_any_hit, hashed_grid_closest_hit
+from warp_accel.kernels.hashed_grid import hashed_grid_any_hit, hashed_grid_closest_hit
 from warp_accel.params import BudgetError
 from warp_accel.scenes.procedural import make_scene
 
@@ -241,17 +240,6 @@ def test_planes_are_the_traversals():
 
 
 # ------------------------------------------------------------------ in-kernel use from a user kernel
-@wp.kernel
-def user_trace(grid: HashedGrid, origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
-               out_t: wp.array(dtype=float), out_prim: wp.array(dtype=int), out_any: wp.array(dtype=int)):
-    i = wp.tid()
-    h = hashed_grid_closest_hit(grid, origins[i], directions[i], 0.0, wp.inf)
-    out_t[i] = h.t
-    out_prim[i] = h.prim
-    a = hashed_grid_any_hit(grid, origins[i], directions[i], 0.0, wp.inf)
-    out_any[i] = wp.where(a.prim >= 0, 1, 0)
-
-
 def test_user_kernel_calls_in_kernel_query():
     rng = np.random.default_rng(SEED + 4)
     s = make_scene("sphere", subdivisions=2)
@@ -259,9 +247,6 @@ def test_user_kernel_calls_in_kernel_query():
     n = 1000
     o = box_points(s, rng, n, grow=0.5)
     d = unit(rng.normal(size=(n, 3)))
-    ot, op, oa = wp.empty(n, dtype=float), wp.empty(n, dtype=int), wp.empty(n, dtype=int)
-    wp.launch(user_trace, n, [g.handle, wp.array(o, dtype=wp.vec3), wp.array(d, dtype=wp.vec3), ot, op, oa])
-    ref = g.trace(o, d)
-    assert np.array_equal(ot.numpy(), ref.t) and np.array_equal(op.numpy(), ref.prim)
-    assert np.array_equal(oa.numpy() == 1, g.trace(o, d, any_hit=True).prim >= 0)
+    # the module-level named funcs (what the docs show), not query_funcs()
+    ref = conftest.assert_user_kernel_matches_trace(g, o, d, hashed_grid_closest_hit, hashed_grid_any_hit)
     assert 0 < (ref.prim >= 0).sum() < n

@@ -3,36 +3,15 @@
 
 import numpy as np
 import pytest
-import warp as wp
 
 from warp_accel.scenes.procedural import make_scene
 
-from conftest import ALL_KINDS, build_cached
-
-_kernels = {}
+from conftest import ALL_KINDS, assert_user_kernel_matches_trace, build_cached, run_user_kernel, user_trace_kernel
 
 
-def user_kernel(accel):
-    """What a user writes: a kernel of their own module (default options) calling the structure's
-    closest-hit and any-hit @wp.func on its handle."""
-    closest, anyhit = accel.query_funcs()
-    key = (accel.handle_type, closest, anyhit)
-    if key not in _kernels:
-        handle_type = accel.handle_type
-
-        @wp.kernel(module="unique")
-        def shade(h: handle_type, o: wp.array(dtype=wp.vec3), d: wp.array(dtype=wp.vec3),
-                  t: wp.array(dtype=float), prim: wp.array(dtype=int), occluded: wp.array(dtype=int)):
-            i = wp.tid()
-            r = closest(h, o[i], d[i], 0.0, 1.0e30)
-            t[i] = r.t
-            prim[i] = r.prim
-            a = anyhit(h, o[i], d[i], 0.0, 1.0e30)
-            occluded[i] = wp.where(a.prim != -1, 1, 0)
-
-        assert shade.module.options.get("fuse_fp", True), "the user kernel must use Warp's default"
-        _kernels[key] = shade
-    return _kernels[key]
+def test_user_kernel_has_warp_default_options():
+    accel = build_cached(make_scene("sphere", seed=3), "bvh")
+    assert user_trace_kernel(accel.handle_type, *accel.query_funcs()).module.options.get("fuse_fp", True)
 
 
 @pytest.mark.parametrize("kind", ALL_KINDS)
@@ -47,25 +26,22 @@ def test_user_kernel_with_default_options_is_watertight(kind):
     c = v.mean(axis=0) + (rng.random(3) - 0.5) * 0.1
     o = np.repeat(c[None], len(targets), 0).astype(np.float32)
     d = (targets - c).astype(np.float32)
-    n = len(o)
-    t = wp.empty(n, dtype=float)
-    prim = wp.empty(n, dtype=int)
-    occ = wp.empty(n, dtype=int)
-    wp.launch(user_kernel(accel), n, [accel.handle, wp.array(o, dtype=wp.vec3), wp.array(d, dtype=wp.vec3), t, prim, occ])
+    t, prim, occ = run_user_kernel(accel, o, d)
     if kind != "warp_mesh":
-        assert int((prim.numpy() < 0).sum()) == 0, f"{kind}: rays escaped the closed sphere in a user kernel"
-        assert occ.numpy().all()
+        assert int((prim < 0).sum()) == 0, f"{kind}: rays escaped the closed sphere in a user kernel"
+        assert occ.all()
     # and the same answers as the library's own trace (compiled with fuse_fp off)
     ref = accel.trace(o, d)
     if kind == "warp_mesh":
-        np.testing.assert_array_equal(prim.numpy() >= 0, ref.prim >= 0)
+        np.testing.assert_array_equal(prim >= 0, ref.prim >= 0)
     else:
-        np.testing.assert_array_equal(t.numpy(), ref.t)
+        np.testing.assert_array_equal(t, ref.t)
 
 
 @pytest.mark.parametrize("kind,params", [("bvh", {"traversal": "stackless"}), ("bvh", {"traversal": "heap"}),
                                          ("bvh", {"traversal": "ordered", "any_traversal": "stackless"}),
-                                         ("kdtree", {"traversal": "restart"})])
+                                         ("kdtree", {"traversal": "restart"}),
+                                         ("uniform_grid", {"distance_field": True})])
 def test_user_kernel_gets_the_built_variant(kind, params):
     """query_funcs follow the build's parameters (not the kind's default traversal): a user kernel
     calling them runs the same code as accel.trace, so its answers are bit-identical to it."""
@@ -75,13 +51,5 @@ def test_user_kernel_gets_the_built_variant(kind, params):
     rng = np.random.default_rng(7)
     o = (rng.random((2000, 3)) * 2.0 - 1.0).astype(np.float32) * 0.5
     d = rng.normal(size=(2000, 3)).astype(np.float32) * np.float32(1e-3)  # short directions: rescaled
-    t = wp.empty(len(o), dtype=float)
-    prim = wp.empty(len(o), dtype=int)
-    occ = wp.empty(len(o), dtype=int)
-    wp.launch(user_kernel(accel), len(o), [accel.handle, wp.array(o, dtype=wp.vec3), wp.array(d, dtype=wp.vec3), t,
-                                           prim, occ])
-    ref = accel.trace(o, d, tmax=1.0e30)
-    np.testing.assert_array_equal(t.numpy(), ref.t)
-    np.testing.assert_array_equal(prim.numpy(), ref.prim)
+    ref = assert_user_kernel_matches_trace(accel, o, d)
     assert (ref.prim >= 0).mean() > 0.9  # origins inside the closed sphere
-    np.testing.assert_array_equal(occ.numpy(), (accel.trace(o, d, tmax=1.0e30, any_hit=True).prim >= 0).astype(int))

@@ -1,7 +1,8 @@
 """BVH: level-by-level build kernels (median / binned SAH / sweep SAH), the depth-first reorder
 with skip (escape) indices, three binary traversals (stackless skip-pointer, ordered with a small
 stack, closest-first with a small heap), and a 4-wide tree collapsed from the binary one with its
-near-to-far traversal; each traversal as closest-hit and any-hit queries on the handle.
+near-to-far traversal; each traversal as closest-hit and any-hit queries on the handle. The ordered
+traversal also runs on spheres, 14-DOPs or oriented boxes as the binary nodes' volumes (h.bv).
 
 Build layout (breadth-first, while building): node n covers slots [start, start + count) of the
 primitive list(s); its children are allocated adjacently (child, child + 1), so a level's nodes
@@ -21,8 +22,8 @@ misses."""
 
 import warp as wp
 
-from .geometry import (INF, SLAB_PAD, Hit, Ray, Triangles, box_abs_max, empty_hit, make_ray, ray_box, ray_valid,
-                       test_prim, with_box_slack)
+from .geometry import (BOX_SLACK_REL, INF, SLAB_PAD, Hit, Ray, Triangles, box_abs_max, empty_hit, make_ray, ray_box,
+                       ray_valid, test_prim, with_box_slack)
 
 # no gradients through a build or a query: skip the backward kernels (compile time)
 wp.set_module_options({"enable_backward": False})
@@ -117,6 +118,10 @@ class BvhHandle:
     abs_max: float  # max |coordinate| of the root box (the rays' box slack, see bvh_ray)
     root_lo: wp.vec3  # the root box, as the binary root node holds it (the wide traversal tests it first)
     root_hi: wp.vec3
+    # per binary node, the volume bounding_volume names beyond its box (empty for "aabb"): "sphere"
+    # (centre, radius) at i; "dop14" the four diagonal slabs' lower ends at 2i, upper ends at 2i + 1;
+    # "obb" axis k (xyz) with its slab's lower end (w) at 4i + k, the three upper ends at 4i + 3
+    bv: wp.array(dtype=wp.vec4)
 
 
 # ---------------------------------------------------------------- build helpers
@@ -1452,68 +1457,345 @@ def traverse_stackless(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit
     return finish(h, best)
 
 
-@wp.func
-def traverse_ordered(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
-    """Near child first; the far child goes on a local stack with its entry t, popped entries that
-    start beyond the best hit are dropped. One push per level: depth <= STACK_SIZE suffices."""
-    best = empty_hit()
-    best.t = tmax
-    if h.num_nodes == 0:  # a build without the binary nodes (only wide traversals selected)
-        return finish(h, best)
-    root = h.nodes[0]
-    best.cost += 1
-    rb = ray_box(ray, root.lo, root.hi, tmin, tmax)
-    if not (rb[0] <= rb[1]):
-        return finish(h, best)
-    st_i = StackI()
-    st_t = StackF()
-    sp = int(0)
-    i = int(0)
-    steps = int(0)
-    done = bool(False)
-    while steps < h.num_nodes:
-        steps += 1
-        node = h.nodes[i]
-        nxt = int(-1)
-        if node.skip < 0:
-            best = test_leaf(h, ray, node, tmin, best, any_hit)
-            if any_hit != 0 and best.prim >= 0:
-                return finish(h, best)
-        else:
-            l = i + 1
-            r = node.first
-            nl = h.nodes[l]
-            nr = h.nodes[r]
-            best.cost += 2
-            bl = ray_box(ray, nl.lo, nl.hi, tmin, best.t)
-            br = ray_box(ray, nr.lo, nr.hi, tmin, best.t)
-            hl = bl[0] <= bl[1]
-            hr = br[0] <= br[1]
-            if hl and hr:
-                if bl[0] <= br[0]:
+def ordered_traversal(setup, enter):
+    """The ordered-stack traversal of the binary tree for one node volume: ``setup(h, ray)`` is what
+    the volume test needs per ray (computed once), ``enter(h, ray, pre, i, node, tmin, tmax) -> vec2``
+    the (t0, t1) interval of node i's volume, empty (t0 > t1) when missed, conservative as ray_box.
+    The box version (aabb_setup, aabb_enter) is traverse_ordered."""
+
+    @wp.func
+    def traverse(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
+        """Near child first; the far child goes on a local stack with its entry t, popped entries that
+        start beyond the best hit are dropped. One push per level: depth <= STACK_SIZE suffices."""
+        best = empty_hit()
+        best.t = tmax
+        if h.num_nodes == 0:  # a build without the binary nodes (only wide traversals selected)
+            return finish(h, best)
+        pre = setup(h, ray)
+        root = h.nodes[0]
+        best.cost += 1
+        rb = enter(h, ray, pre, 0, root, tmin, tmax)
+        if not (rb[0] <= rb[1]):
+            return finish(h, best)
+        st_i = StackI()
+        st_t = StackF()
+        sp = int(0)
+        i = int(0)
+        steps = int(0)
+        done = bool(False)
+        while steps < h.num_nodes:
+            steps += 1
+            node = h.nodes[i]
+            nxt = int(-1)
+            if node.skip < 0:
+                best = test_leaf(h, ray, node, tmin, best, any_hit)
+                if any_hit != 0 and best.prim >= 0:
+                    return finish(h, best)
+            else:
+                l = i + 1
+                r = node.first
+                nl = h.nodes[l]
+                nr = h.nodes[r]
+                best.cost += 2
+                bl = enter(h, ray, pre, l, nl, tmin, best.t)
+                br = enter(h, ray, pre, r, nr, tmin, best.t)
+                hl = bl[0] <= bl[1]
+                hr = br[0] <= br[1]
+                if hl and hr:
+                    if bl[0] <= br[0]:
+                        nxt = l
+                        st_i[sp] = r
+                        st_t[sp] = br[0]
+                    else:
+                        nxt = r
+                        st_i[sp] = l
+                        st_t[sp] = bl[0]
+                    sp += 1
+                elif hl:
                     nxt = l
-                    st_i[sp] = r
-                    st_t[sp] = br[0]
-                else:
+                elif hr:
                     nxt = r
-                    st_i[sp] = l
-                    st_t[sp] = bl[0]
-                sp += 1
-            elif hl:
-                nxt = l
-            elif hr:
-                nxt = r
-        while nxt < 0 and sp > 0:
-            sp -= 1
-            if st_t[sp] <= best.t * SLAB_PAD:  # the entry t is rounded: compare as ray_box does
-                nxt = st_i[sp]
-        if nxt < 0:
-            done = True
-            break
-        i = nxt
-    if not done:
-        best.capped = 1  # every node is visited at most once: never expected
-    return finish(h, best)
+            while nxt < 0 and sp > 0:
+                sp -= 1
+                if st_t[sp] <= best.t * SLAB_PAD:  # the entry t is rounded: compare as ray_box does
+                    nxt = st_i[sp]
+            if nxt < 0:
+                done = True
+                break
+            i = nxt
+        if not done:
+            best.capped = 1  # every node is visited at most once: never expected
+        return finish(h, best)
+
+    return traverse
+
+
+@wp.func
+def aabb_setup(h: BvhHandle, ray: Ray) -> int:
+    return 0  # the box test's per-ray values are in the Ray already
+
+
+@wp.func
+def aabb_enter(h: BvhHandle, ray: Ray, pre: int, i: int, node: BvhNode, tmin: float, tmax: float) -> wp.vec2:
+    return ray_box(ray, node.lo, node.hi, tmin, tmax)
+
+
+traverse_ordered = ordered_traversal(aabb_setup, aabb_enter)
+
+
+# ---------------------------------------------------------------- other node volumes (bounding_volume)
+# The same binary tree (nodes, skip indices, leaves), each node also bounded by a sphere, a 14-DOP or
+# an oriented box, which the ordered traversal tests instead of the box (sphere, obb: three slabs on
+# the node's principal axes) or after it (dop14: the box is its three axis slabs, four diagonal slabs
+# follow). Built from each node's slot range (a subtree's slots are contiguous, node_ranges_serial).
+# Exact like ray_box: the volumes are rounded outwards to
+# float32 at the build, the tests run in float64 and widen them by the triangle tests' position
+# error (with_box_slack's e), and the t intervals come back rounded outwards.
+
+DOP_AXES = wp.constant(4)  # the diagonals (1, 1, 1), (1, 1, -1), (1, -1, 1), (-1, 1, 1) (diag_proj)
+F32_ROUND = wp.constant(2.0**-23)  # > float32's relative rounding error (2^-24)
+TINY_ND = wp.constant(2.0**-40)  # a smaller diagonal direction component counts as 0 (as TINY_DIR)
+F64_SLACK = wp.constant(2.0**-40)  # of |o - c|: the float64 sphere test's own rounding
+OBB_SWEEPS = wp.constant(6)  # Jacobi sweeps of a 3x3 covariance: converged to float64 well before
+
+
+@wp.func
+def f32_down(x: wp.float64) -> float:
+    """A float32 <= x: lowered by more than the conversion's rounding (1e-30: its absolute part near 0)."""
+    return float(x - wp.abs(x) * wp.float64(F32_ROUND) - wp.float64(1.0e-30))
+
+
+@wp.func
+def f32_up(x: wp.float64) -> float:
+    return float(x + wp.abs(x) * wp.float64(F32_ROUND) + wp.float64(1.0e-30))
+
+
+@wp.func
+def vec3d_of(v: wp.vec3) -> wp.vec3d:
+    return wp.vec3d(wp.float64(v[0]), wp.float64(v[1]), wp.float64(v[2]))
+
+
+@wp.func
+def diag_proj(v: wp.vec3d) -> wp.vec4d:
+    """v on the four diagonals (unnormalised: sums of float32 values, exact in float64 but for far
+    apart exponents); the build and the traversal use this one function."""
+    return wp.vec4d(v[0] + v[1] + v[2], v[0] + v[1] - v[2], v[0] - v[1] + v[2], -v[0] + v[1] + v[2])
+
+
+@wp.kernel
+def node_ranges_serial(num: int, nodes: wp.array(dtype=BvhNode), ranges: wp.array(dtype=wp.vec2i)):
+    """One thread, bottom-up (children have larger indices): node i's subtree holds slots
+    [ranges[i][0], ranges[i][1]); contiguous, but not in depth-first order (larger child first)."""
+    for k in range(num):
+        i = num - 1 - k
+        n = nodes[i]
+        if n.skip < 0:
+            ranges[i] = wp.vec2i(n.first, n.first - n.skip)
+        else:
+            a = ranges[i + 1]
+            b = ranges[n.first]
+            ranges[i] = wp.vec2i(wp.min(a[0], b[0]), wp.max(a[1], b[1]))
+
+
+@wp.func
+def jacobi_rotate(a: wp.mat33d, v: wp.mat33d, p: int, q: int):
+    """One Jacobi rotation zeroing a[p, q] of the symmetric a (Golub & Van Loan 8.5); v collects them."""
+    apq = a[p, q]
+    if apq == wp.float64(0.0):
+        return a, v
+    theta = (a[q, q] - a[p, p]) / (wp.float64(2.0) * apq)
+    t = wp.float64(1.0) / (wp.abs(theta) + wp.sqrt(theta * theta + wp.float64(1.0)))  # 0 when theta^2 overflows
+    if theta < wp.float64(0.0):
+        t = -t
+    c = wp.float64(1.0) / wp.sqrt(t * t + wp.float64(1.0))
+    j = wp.identity(n=3, dtype=wp.float64)
+    j[p, p] = c
+    j[q, q] = c
+    j[p, q] = t * c
+    j[q, p] = -t * c
+    return wp.mul(wp.transpose(j), wp.mul(a, j)), wp.mul(v, j)
+
+
+@wp.func
+def obb_axes(verts: wp.array(dtype=wp.vec3), prim_idx: wp.array(dtype=int), r: wp.vec2i, c: wp.vec3d) -> wp.mat33d:
+    """Columns: the principal axes of the vertices of slots [r[0], r[1]) (covariance about c, cyclic
+    Jacobi sweeps); any orthonormal frame is correct (the slabs are fitted to it), PCA makes it tight."""
+    s1 = wp.vec3d()
+    s2 = wp.mat33d()
+    for s in range(r[0], r[1]):
+        p = prim_idx[s]
+        for k in range(3):
+            x = vec3d_of(verts[3 * p + k]) - c
+            s1 = s1 + x
+            s2 = s2 + wp.outer(x, x)
+    inv = wp.float64(1.0) / wp.float64(3 * (r[1] - r[0]))
+    m = s1 * inv
+    a = s2 * inv - wp.outer(m, m)
+    v = wp.identity(n=3, dtype=wp.float64)
+    for _sweep in range(OBB_SWEEPS):
+        a, v = jacobi_rotate(a, v, 0, 1)
+        a, v = jacobi_rotate(a, v, 0, 2)
+        a, v = jacobi_rotate(a, v, 1, 2)
+    return v
+
+
+@wp.kernel
+def node_volumes(kind: int, nodes: wp.array(dtype=BvhNode), ranges: wp.array(dtype=wp.vec2i),
+                 verts: wp.array(dtype=wp.vec3), prim_idx: wp.array(dtype=int), bv: wp.array(dtype=wp.vec4)):
+    """Node i's volume over its triangles' vertices. kind 1 (sphere): centred on the box centre, the
+    radius the largest vertex distance (float64, rounded up); kind 2 (dop14): the vertices' diagonal
+    projections' min and max, rounded outwards; kind 3 (obb): their projections' range on the node's
+    principal axes as stored (float32), rounded outwards."""
+    i = wp.tid()
+    r = ranges[i]
+    n = nodes[i]
+    c = vec3d_of(centroid(n.lo, n.hi))
+    ax = wp.identity(n=3, dtype=wp.float64)
+    if kind == 3:
+        ax = obb_axes(verts, prim_idx, r, c)
+        for k in range(3):  # the axes as the traversal reads them
+            for j in range(3):
+                ax[j, k] = wp.float64(float(ax[j, k]))
+    far = wp.float64(0.0)
+    lo = wp.vec4d(wp.float64(INF))
+    hi = wp.vec4d(wp.float64(-INF))
+    for s in range(r[0], r[1]):
+        p = prim_idx[s]
+        for k in range(3):
+            v = vec3d_of(verts[3 * p + k])
+            if kind == 1:
+                far = wp.max(far, wp.length_sq(v - c))
+            else:
+                q = diag_proj(v)
+                if kind == 3:
+                    pv = wp.mul(v, ax)
+                    q = wp.vec4d(pv[0], pv[1], pv[2], wp.float64(0.0))
+                for a in range(DOP_AXES):
+                    lo[a] = wp.min(lo[a], q[a])
+                    hi[a] = wp.max(hi[a], q[a])
+    # the projections' float64 rounding (absolute: of the coordinates' magnitude)
+    e = wp.vec4d(wp.float64(box_abs_max(n.lo, n.hi)) * wp.float64(4.0 * F64_SLACK))
+    lo = lo - e
+    hi = hi + e
+    if kind == 1:
+        bv[i] = wp.vec4(float(c[0]), float(c[1]), float(c[2]), f32_up(wp.sqrt(far)))
+    elif kind == 2:
+        bv[2 * i] = wp.vec4(f32_down(lo[0]), f32_down(lo[1]), f32_down(lo[2]), f32_down(lo[3]))
+        bv[2 * i + 1] = wp.vec4(f32_up(hi[0]), f32_up(hi[1]), f32_up(hi[2]), f32_up(hi[3]))
+    else:
+        for k in range(3):
+            bv[4 * i + k] = wp.vec4(float(ax[0, k]), float(ax[1, k]), float(ax[2, k]), f32_down(lo[k]))
+        bv[4 * i + 3] = wp.vec4(f32_up(hi[0]), f32_up(hi[1]), f32_up(hi[2]), 0.0)
+
+
+@wp.struct
+class BvRay:
+    """The ray in float64 for the sphere, 14-DOP and OBB tests, computed once per ray (bv_setup)."""
+
+    o: wp.vec3d
+    d: wp.vec3d
+    inv_dd: wp.float64  # 1 / |d|^2
+    e: wp.float64  # the triangle tests' position error per axis (with_box_slack), rounded up
+    no: wp.vec4d  # diag_proj(o)
+    nd: wp.vec4d  # diag_proj(d)
+
+
+@wp.func
+def bv_setup(h: BvhHandle, ray: Ray) -> BvRay:
+    p = BvRay()
+    p.o = vec3d_of(ray.o)
+    p.d = vec3d_of(ray.d)
+    p.inv_dd = wp.float64(1.0) / wp.dot(p.d, p.d)  # d != 0 (ray_valid)
+    m = wp.max(wp.max(wp.abs(ray.o[0]), wp.abs(ray.o[1])), wp.abs(ray.o[2]))
+    p.e = (wp.float64(m) + wp.float64(h.abs_max)) * wp.float64(BOX_SLACK_REL) * wp.float64(1.01)
+    p.no = diag_proj(p.o)
+    p.nd = diag_proj(p.d)
+    return p
+
+
+@wp.func
+def interval_f32(t0: wp.float64, t1: wp.float64) -> wp.vec2:
+    """A float64 (t0, t1) rounded outwards to float32; ray_box's empty interval when t0 > t1 (or NaN)."""
+    if not (t0 <= t1):
+        return wp.vec2(INF, -INF)
+    return wp.vec2(f32_down(t0), f32_up(t1))
+
+
+@wp.func
+def slab_clip(t: wp.vec2d, lo: float, hi: float, no: wp.float64, nd: wp.float64, w: wp.float64) -> wp.vec2d:
+    """t cut by the slab lo - w <= n.(o + t d) <= hi + w (no = n.o, nd = n.d; |nd| < TINY_ND counts as 0
+    and gives +-inf, as geometry.slab_inv); compares as ray_box, so a NaN from 0 * inf is ignored."""
+    inv = wp.float64(INF)
+    if wp.abs(nd) >= wp.float64(TINY_ND):
+        inv = wp.float64(1.0) / nd
+    ta = (wp.float64(lo) - w - no) * inv
+    tb = (wp.float64(hi) + w - no) * inv
+    if ta > tb:
+        tmp = ta
+        ta = tb
+        tb = tmp
+    t0 = t[0]
+    t1 = t[1]
+    if ta > t0:
+        t0 = ta
+    if tb < t1:
+        t1 = tb
+    return wp.vec2d(t0, t1)
+
+
+@wp.func
+def sphere_enter(h: BvhHandle, ray: Ray, pre: BvRay, i: int, node: BvhNode, tmin: float, tmax: float) -> wp.vec2:
+    """Ray-sphere interval from the closest approach (the perpendicular offset l, not the cancelling
+    b^2 - ac form); the radius widened by 2e (the position error, sqrt(3) e in 3D) and the float64
+    rounding of l (of |o - c|); clipped as ray_box clips."""
+    s = h.bv[i]
+    f = pre.o - vec3d_of(wp.vec3(s[0], s[1], s[2]))
+    tc = -wp.dot(f, pre.d) * pre.inv_dd
+    l = f + pre.d * tc
+    fm = wp.max(wp.max(wp.abs(f[0]), wp.abs(f[1])), wp.abs(f[2]))
+    rad = wp.float64(s[3]) + wp.float64(2.0) * pre.e + fm * wp.float64(F64_SLACK)
+    disc = rad * rad - wp.dot(l, l)
+    if not (disc >= wp.float64(0.0)):
+        return wp.vec2(INF, -INF)
+    hc = wp.sqrt(disc * pre.inv_dd)
+    return interval_f32(wp.max(tc - hc, wp.float64(tmin)), wp.min(tc + hc, wp.float64(tmax * SLAB_PAD)))
+
+
+@wp.func
+def dop14_enter(h: BvhHandle, ray: Ray, pre: BvRay, i: int, node: BvhNode, tmin: float, tmax: float) -> wp.vec2:
+    """The box (ray_box), then the four diagonal slabs, each widened by 4e (a projection on (+-1, +-1,
+    +-1) moves by 3e at most)."""
+    b = ray_box(ray, node.lo, node.hi, tmin, tmax)
+    if not (b[0] <= b[1]):
+        return b
+    lo = h.bv[2 * i]
+    hi = h.bv[2 * i + 1]
+    w = wp.float64(4.0) * pre.e
+    t = wp.vec2d(wp.float64(b[0]), wp.float64(b[1]))
+    for a in range(DOP_AXES):
+        t = slab_clip(t, lo[a], hi[a], pre.no[a], pre.nd[a], w)
+    return interval_f32(t[0], t[1])
+
+
+@wp.func
+def obb_enter(h: BvhHandle, ray: Ray, pre: BvRay, i: int, node: BvhNode, tmin: float, tmax: float) -> wp.vec2:
+    """Three slabs on the node's own axes (xyz of bv[4i + k], lower ends in their w, upper ends in
+    bv[4i + 3]), each widened by 2e (a unit axis: |n|_1 <= sqrt(3)); the box is not tested."""
+    up = h.bv[4 * i + 3]
+    w = wp.float64(2.0) * pre.e
+    t = wp.vec2d(wp.float64(tmin), wp.float64(tmax * SLAB_PAD))
+    for k in range(3):
+        a = h.bv[4 * i + k]
+        n = vec3d_of(wp.vec3(a[0], a[1], a[2]))
+        t = slab_clip(t, a[3], up[k], wp.dot(n, pre.o), wp.dot(n, pre.d), w)
+    return interval_f32(t[0], t[1])
+
+
+traverse_ordered_sphere = ordered_traversal(bv_setup, sphere_enter)
+traverse_ordered_dop14 = ordered_traversal(bv_setup, dop14_enter)
+traverse_ordered_obb = ordered_traversal(bv_setup, obb_enter)
+
+
 
 
 @wp.func
@@ -1793,68 +2075,33 @@ def bvh_ray(h: BvhHandle, o: wp.vec3, d: wp.vec3) -> Ray:
     return with_box_slack(make_ray(o, d), h.abs_max)
 
 
-@wp.func
-def bvh_closest_hit_stackless(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    ray = bvh_ray(h, o, d)
-    if not (ray_valid(ray) and tmin <= tmax):
-        return empty_hit()
-    return traverse_stackless(h, ray, tmin, tmax, 0)
+def bvh_queries(traverse):
+    """(closest-hit, any-hit) queries on the handle for a traversal ``traverse(h, ray, tmin, tmax, any_hit)``."""
+
+    @wp.func
+    def closest(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+        ray = bvh_ray(h, o, d)
+        if not (ray_valid(ray) and tmin <= tmax):
+            return empty_hit()
+        return traverse(h, ray, tmin, tmax, 0)
+
+    @wp.func
+    def any_hit(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
+        ray = bvh_ray(h, o, d)
+        if not (ray_valid(ray) and tmin <= tmax):
+            return empty_hit()
+        return traverse(h, ray, tmin, tmax, 1)
+
+    return closest, any_hit
 
 
-@wp.func
-def bvh_any_hit_stackless(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    ray = bvh_ray(h, o, d)
-    if not (ray_valid(ray) and tmin <= tmax):
-        return empty_hit()
-    return traverse_stackless(h, ray, tmin, tmax, 1)
-
-
-@wp.func
-def bvh_closest_hit_ordered(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    ray = bvh_ray(h, o, d)
-    if not (ray_valid(ray) and tmin <= tmax):
-        return empty_hit()
-    return traverse_ordered(h, ray, tmin, tmax, 0)
-
-
-@wp.func
-def bvh_any_hit_ordered(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    ray = bvh_ray(h, o, d)
-    if not (ray_valid(ray) and tmin <= tmax):
-        return empty_hit()
-    return traverse_ordered(h, ray, tmin, tmax, 1)
-
-
-@wp.func
-def bvh_closest_hit_heap(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    ray = bvh_ray(h, o, d)
-    if not (ray_valid(ray) and tmin <= tmax):
-        return empty_hit()
-    return traverse_heap(h, ray, tmin, tmax, 0)
-
-
-@wp.func
-def bvh_any_hit_heap(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    ray = bvh_ray(h, o, d)
-    if not (ray_valid(ray) and tmin <= tmax):
-        return empty_hit()
-    return traverse_heap(h, ray, tmin, tmax, 1)
-
-
-@wp.func
-def bvh_closest_hit_wide4(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    ray = bvh_ray(h, o, d)
-    if not (ray_valid(ray) and tmin <= tmax):
-        return empty_hit()
-    return traverse_wide4(h, ray, tmin, tmax, 0)
-
-
-@wp.func
-def bvh_any_hit_wide4(h: BvhHandle, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    ray = bvh_ray(h, o, d)
-    if not (ray_valid(ray) and tmin <= tmax):
-        return empty_hit()
-    return traverse_wide4(h, ray, tmin, tmax, 1)
+bvh_closest_hit_stackless, bvh_any_hit_stackless = bvh_queries(traverse_stackless)
+bvh_closest_hit_ordered, bvh_any_hit_ordered = bvh_queries(traverse_ordered)
+bvh_closest_hit_heap, bvh_any_hit_heap = bvh_queries(traverse_heap)
+bvh_closest_hit_wide4, bvh_any_hit_wide4 = bvh_queries(traverse_wide4)
+bvh_closest_hit_sphere, bvh_any_hit_sphere = bvh_queries(traverse_ordered_sphere)
+bvh_closest_hit_dop14, bvh_any_hit_dop14 = bvh_queries(traverse_ordered_dop14)
+bvh_closest_hit_obb, bvh_any_hit_obb = bvh_queries(traverse_ordered_obb)
 
 
 # The defaults: the fastest variant per query type, measured single-thread against warp_mesh on the

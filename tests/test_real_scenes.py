@@ -16,6 +16,7 @@ PATHS = shared_scene_paths()
 # (kind, parameters): every structure at its defaults, plus the variants the issues name
 CASES = [(k, {}) for k in STRUCTURE_KINDS if k != "brute_force"]
 CASES += [("irregular_grid", {"expansion_subset_only": False}), ("kdtree", {"traversal": "restart"})]
+CASES += [("bvh", {"bounding_volume": bv}) for bv in ("sphere", "dop14", "obb")]  # issue 14 item 5
 INTERIORS = ("sponza", "bathroom", "kitchen")
 WIDTH, HEIGHT = 64, 48
 

@@ -65,6 +65,7 @@ def test_user_kernel_with_default_options_is_watertight(kind):
 
 @pytest.mark.parametrize("kind,params", [("bvh", {"traversal": "stackless"}), ("bvh", {"traversal": "heap"}),
                                          ("bvh", {"traversal": "ordered", "any_traversal": "stackless"}),
+                                         ("bvh", {"bounding_volume": "sphere"}), ("bvh", {"bounding_volume": "obb"}),
                                          ("kdtree", {"traversal": "restart"})])
 def test_user_kernel_gets_the_built_variant(kind, params):
     """query_funcs follow the build's parameters (not the kind's default traversal): a user kernel

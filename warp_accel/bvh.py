@@ -1,6 +1,8 @@
 """bvh: bounding volume hierarchy built level by level in kernels (median, binned SAH, sweep SAH) or
 bottom-up by agglomerative clustering (PLOC), optionally improved by subtree reinsertion, stored depth-first with skip indices; stackless, ordered-stack and closest-first-heap traversals of
-the binary tree, and a 4-wide tree collapsed from it by the SAH (the default traversal)."""
+the binary tree, and a 4-wide tree collapsed from it by the SAH (the default traversal). The binary
+nodes may also carry spheres, 14-DOPs or oriented boxes (bounding_volume), which the ordered
+traversal then tests."""
 
 import math
 import time
@@ -33,6 +35,14 @@ AUTO_CLOSEST = "wide4"
 AUTO_ANY = "wide4"
 NODE_BYTES = 32
 WIDE_NODE_BYTES = 128
+# bounding_volume -> (closest-hit, any-hit) ordered traversal testing it, kernels.bvh.node_volumes'
+# kind code, bytes per binary node on top of the node (h.bv); the box itself is the node's
+BOUNDING_VOLUMES = {
+    "aabb": (None, 0, 0),
+    "sphere": ((K.bvh_closest_hit_sphere, K.bvh_any_hit_sphere), 1, 16),
+    "dop14": ((K.bvh_closest_hit_dop14, K.bvh_any_hit_dop14), 2, 32),
+    "obb": ((K.bvh_closest_hit_obb, K.bvh_any_hit_obb), 3, 64),
+}
 
 
 @register("bvh")
@@ -58,9 +68,15 @@ class BvhAccel(Accel):
             "reinsert_batch": Param(0.05, "reinsertion: fraction of the tree's nodes taken out per pass", "number",
                                     lo=0.0, lo_open=True, hi=1.0),
             "traversal": Param("auto", "closest-hit traversal (and any-hit unless any_traversal is set); auto: "
-                               "wide4, the fastest measured for both", "str", choices=("auto",) + tuple(TRAVERSALS)),
+                               "wide4, the fastest measured for both (ordered for a bounding_volume other than aabb)",
+                               "str", choices=("auto",) + tuple(TRAVERSALS)),
             "any_traversal": Param(None, "any-hit traversal; None: as traversal", "str",
                                    choices=("auto",) + tuple(TRAVERSALS), none=True),
+            "bounding_volume": Param("aabb", "binary node volume the traversal tests: aabb (the node boxes), sphere "
+                                     "(around each box centre, holding the node's triangles), dop14 (the box and "
+                                     "four diagonal slabs) or obb (a box on the node's principal axes); other than "
+                                     "aabb: the same tree, ordered traversal only", "str",
+                                     choices=tuple(BOUNDING_VOLUMES)),
             # Ct: a binary node, and for the collapse a wide node visit (~ one watertight test here, measured)
             "cost_ratio": Param(1.0, "SAH intersection : traversal cost, for the binary splits and the 4-wide "
                                 "collapse", "number", lo=0.0, lo_open=True),
@@ -81,6 +97,11 @@ class BvhAccel(Accel):
 
     def _check_params(self):
         super()._check_params()
+        bv = self.param("bounding_volume")
+        if bv != "aabb" and self._selected() != ("ordered", "ordered"):
+            raise ValueError(f"bvh: bounding_volume={bv!r} has the ordered traversal only; got traversal="
+                             f"{self.param('traversal')!r}, any_traversal={self.param('any_traversal')!r} (use "
+                             f"'ordered' or 'auto')")
         check_budget("bvh", self.build_bytes_estimate(), self.param("max_memory_bytes"), "the build (estimated peak)")
         # balanced halving must reach max_leaf_size within max_depth
         n = self.scene.num_triangles
@@ -103,6 +124,9 @@ class BvhAccel(Accel):
         # a reinserted tree on the 4-wide one (tests/test_bvh_builders.py crosses the rest)
         out.append(("ploc-stackless", {"builder": "ploc", "traversal": "stackless"}))
         out.append(("binned_sah-reinsert", {"reinsert_passes": 2}))
+        for bv in BOUNDING_VOLUMES:
+            if bv != "aabb":
+                out.append((bv, {"bounding_volume": bv}))
         return out
 
     def planes(self):
@@ -149,6 +173,7 @@ class BvhAccel(Accel):
                    + 2 * NODE_BYTES + 4 + 36 + 8)  # the kept nodes, order, triangles; sizes, dfs
         if self.keeps_wide():
             per_tri += 2 * WIDE_NODE_BYTES + 16 + 2 * 52  # wide nodes (<= interior binary nodes) and a copy; scratch
+        per_tri += 2 * (BOUNDING_VOLUMES[self.param("bounding_volume")][2] + 8)  # node volumes and slot ranges
         if self.param("builder") in BOTTOM_UP or self.param("reinsert_passes") > 0:
             per_tri += (2 * 44 + 4  # the pointer tree (2n nodes: box, children, parent, leaf range), plist
                         + 16 + 2 * 4 + 5 * 4  # Morton keys and values; cluster lists; per-pass flags and scans
@@ -164,13 +189,29 @@ class BvhAccel(Accel):
         t = self.param(name)
         if t is None:
             t = self.param("traversal")
-        return auto if t == "auto" else t
+        if t == "auto":
+            return auto if self.param("bounding_volume") == "aabb" else "ordered"
+        return t
 
     def trace_funcs(self):
         """The chosen closest-hit and any-hit traversals, each compiled in (no runtime switch); the
         same functions serve user kernels (they rescale the direction themselves)."""
+        bv = BOUNDING_VOLUMES[self.param("bounding_volume")][0]
+        if bv is not None:
+            return bv
         return (TRAVERSALS[self._traversal("traversal", AUTO_CLOSEST)][0],
                 TRAVERSALS[self._traversal("any_traversal", AUTO_ANY)][1])
+
+    def _node_volumes(self, nodes, num_nodes, order, verts):
+        """h.bv for the bounding_volume: each binary node's sphere, diagonal slabs or oriented box over its
+        slot range."""
+        _, code, nbytes = BOUNDING_VOLUMES[self.param("bounding_volume")]
+        dev = self.device
+        ranges = wp.empty(num_nodes, dtype=wp.vec2i, device=dev)
+        wp.launch(K.node_ranges_serial, 1, [num_nodes, nodes, ranges], device=dev)
+        bv = wp.empty(num_nodes * nbytes // 16, dtype=wp.vec4, device=dev)
+        wp.launch(K.node_volumes, num_nodes, [code, nodes, ranges, verts, order, bv], device=dev)
+        return bv
 
     def _build(self):
         dev = self.device
@@ -440,6 +481,10 @@ class BvhAccel(Accel):
         root = nodes[0:1].numpy()[0]
         h.root_lo = wp.vec3(*[float(x) for x in root["lo"]])
         h.root_hi = wp.vec3(*[float(x) for x in root["hi"]])
+        h.bv = wp.empty(0, dtype=wp.vec4, device=dev)
+        if self.param("bounding_volume") != "aabb":
+            h.bv = timed("volumes", self._node_volumes, nodes, num_nodes, order, verts)
+            self.arrays["bounding_volumes"] = h.bv
         self.handle = h
         self._levels = None  # refit's per-level orders, made on the first GPU refit
         self.num_nodes = num_nodes
@@ -468,6 +513,8 @@ class BvhAccel(Accel):
             "max_leaf_size": int(sizes[hist > 0].max()) if leaves else 0,
             "build_passes_seconds": passes_total,
             "node_bytes": NODE_BYTES,
+            "bounding_volume": self.param("bounding_volume"),
+            "bounding_volume_bytes": BOUNDING_VOLUMES[self.param("bounding_volume")][2],  # per node, on top
             "reinsert_passes": reinsert_passes,
             **self._builder_stats,
         })
@@ -707,6 +754,9 @@ class BvhAccel(Accel):
                 for begin, count in zip(np.cumsum([0] + sizes[:-1]), sizes):
                     wp.launch(K.refit_wide_level, count, [order, int(begin), verts, slot_prim, h.wnodes,
                                                           h.leaf_bits], device=dev)
+        if h.bv.shape[0]:
+            h.bv = self._node_volumes(h.nodes, h.num_nodes, h.prim_idx, scene.tri_verts_array(dev))
+            self.arrays["bounding_volumes"] = h.bv
         if h.num_nodes:
             root = h.nodes[0:1].numpy()[0]
             lo, hi = root["lo"], root["hi"]

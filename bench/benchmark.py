@@ -267,6 +267,25 @@ def git_dirty():
         return None
 
 
+def run_record(script, argv, args, device):
+    """The head of a per-view bench script's JSON (bench/packets.py, bench/bv_kinds.py): the command,
+    Warp version, commit (and whether the tree was dirty), date, ray settings, device, load average."""
+    return {"command": f"python bench/{script} " + " ".join(argv if argv is not None else sys.argv[1:]),
+            "warp": wp.config.version, "commit": git_commit(), "commit_dirty": git_dirty(),
+            "date": time.strftime("%Y-%m-%d %H:%M"),
+            "width": args.width, "height": args.height, "views": args.views, "repeats": args.repeats,
+            "seed": args.seed, "device": str(device), "loadavg": list(os.getloadavg()), "scenes": []}
+
+
+def write_record(result, md, out):
+    """The JSON at ``out`` and its markdown beside it (same name, .md)."""
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    with open(out, "w") as f:
+        json.dump(result, f, indent=1, default=float)
+    with open(os.path.splitext(out)[0] + ".md", "w") as f:
+        f.write(md)
+
+
 def geomean(xs):
     xs = [float(x) for x in xs if x is not None and x > 0 and math.isfinite(x)]
     return math.exp(sum(math.log(x) for x in xs) / len(xs)) if xs else None

@@ -16,10 +16,8 @@ triangle tests per ray, and mismatches against the boxes (primary: t bit for bit
 shadow: hit/miss), which must be 0."""
 
 import argparse
-import json
 import os
 import sys
-import time
 
 import numpy as np
 import warp as wp
@@ -157,21 +155,13 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="JSON file (a .md of the tables beside it)")
     args = ap.parse_args(argv)
     dev = wp.get_device(args.device)
-    result = {"command": "python bench/bv_kinds.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-              "warp": wp.config.version, "commit": B.git_commit(), "commit_dirty": B.git_dirty(),
-              "date": time.strftime("%Y-%m-%d %H:%M"),
-              "width": args.width, "height": args.height, "views": args.views, "repeats": args.repeats,
-              "seed": args.seed, "device": str(dev), "loadavg": list(os.getloadavg()), "scenes": []}
+    result = B.run_record("bv_kinds.py", argv, args, dev)
     for spec in args.scenes:
         result["scenes"].append(bench_scene(spec, args, dev))
     md = markdown(result)
     print(md)
     if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(result, f, indent=1, default=float)
-        with open(os.path.splitext(args.out)[0] + ".md", "w") as f:
-            f.write(md)
+        B.write_record(result, md, args.out)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,6 @@ Visits: per-ray = wide nodes visited per ray; packets: fetches = wide nodes the 
 rays, boxes = ray_box4 tests per ray (one per node a ray is asked about)."""
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -251,21 +250,13 @@ def main(argv=None):
     args = ap.parse_args(argv)
     dev = wp.get_device(args.device)
     wp.load_module(P._kernels(), device=dev)
-    result = {"command": "python bench/packets.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-              "warp": wp.config.version, "commit": B.git_commit(), "commit_dirty": B.git_dirty(),
-              "date": time.strftime("%Y-%m-%d %H:%M"),
-              "width": args.width, "height": args.height, "views": args.views, "repeats": args.repeats,
-              "seed": args.seed, "device": str(dev), "loadavg": list(os.getloadavg()), "scenes": []}
+    result = B.run_record("packets.py", argv, args, dev)
     for spec in args.scenes:
         result["scenes"].append(bench_scene(spec, args, dev))
     md = markdown(result)
     print(md)
     if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(result, f, indent=1, default=float)
-        with open(os.path.splitext(args.out)[0] + ".md", "w") as f:
-            f.write(md)
+        B.write_record(result, md, args.out)
 
 
 if __name__ == "__main__":

@@ -191,3 +191,26 @@ def test_bad_values_refused(scenes):
     acc = build_cached(scene, "bvh", bounding_volume="dop14", traversal="ordered", any_traversal="auto")
     assert not acc.keeps_wide() and acc.keeps_binary()
 
+
+
+def test_bench_bv_kinds_quickest(tmp_path):
+    """bench/bv_kinds.py at its smallest: the record, one tree for every volume, 0 mismatches."""
+    import json
+    import os
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bench"))
+    import bv_kinds
+
+    out = tmp_path / "bv.json"
+    bv_kinds.main(["--scenes", "soup", "--views", "1", "--width", "16", "--height", "12", "--repeats", "1",
+                   "--out", str(out)])
+    r = json.loads(out.read_text())
+    assert r["command"].startswith("python bench/bv_kinds.py --scenes soup") and r["commit"]
+    (sc,) = r["scenes"]
+    assert all(sc["same_tree"].values()) and set(sc["builds"]) == {"aabb", *VOLUMES}
+    for s in ("primary", "shadow"):
+        for bv in ("aabb", *VOLUMES):
+            e = sc["views"][0][s][bv]
+            assert e["hit_mismatches"] == 0 and e["t_mismatches"] == 0 and e["bv_tests_per_ray"] >= 1
+    assert (tmp_path / "bv.md").read_text() == bv_kinds.markdown(r)

@@ -1696,8 +1696,9 @@ class BvRay:
     d: wp.vec3d
     inv_dd: wp.float64  # 1 / |d|^2
     e: wp.float64  # the triangle tests' position error per axis (with_box_slack), rounded up
-    no: wp.vec4d  # diag_proj(o)
-    nd: wp.vec4d  # diag_proj(d)
+    no: wp.vec4  # dop14: diag_proj(o) rounded to float32
+    inv_nd: wp.vec4  # dop14: 1 / diag_proj(d) (float64, then rounded); +inf where |diag_proj(d)| < TINY_ND
+    w: float  # dop14: the diagonal slabs' widening, 4e: a projection on (+-1, +-1, +-1) moves by 3e at most
 
 
 @wp.func
@@ -1708,8 +1709,15 @@ def bv_setup(h: BvhHandle, ray: Ray) -> BvRay:
     p.inv_dd = wp.float64(1.0) / wp.dot(p.d, p.d)  # d != 0 (ray_valid)
     m = wp.max(wp.max(wp.abs(ray.o[0]), wp.abs(ray.o[1])), wp.abs(ray.o[2]))
     p.e = (wp.float64(m) + wp.float64(h.abs_max)) * wp.float64(BOX_SLACK_REL) * wp.float64(1.01)
-    p.no = diag_proj(p.o)
-    p.nd = diag_proj(p.d)
+    no = diag_proj(p.o)
+    nd = diag_proj(p.d)
+    inv = wp.vec4(INF)
+    for a in range(DOP_AXES):
+        if wp.abs(nd[a]) >= wp.float64(TINY_ND):
+            inv[a] = float(wp.float64(1.0) / nd[a])
+    p.no = wp.vec4(float(no[0]), float(no[1]), float(no[2]), float(no[3]))
+    p.inv_nd = inv
+    p.w = f32_up(wp.float64(4.0) * p.e)
     return p
 
 
@@ -1723,8 +1731,9 @@ def interval_f32(t0: wp.float64, t1: wp.float64) -> wp.vec2:
 
 @wp.func
 def slab_clip(t: wp.vec2d, lo: float, hi: float, no: wp.float64, nd: wp.float64, w: wp.float64) -> wp.vec2d:
-    """t cut by the slab lo - w <= n.(o + t d) <= hi + w (no = n.o, nd = n.d; |nd| < TINY_ND counts as 0
-    and gives +-inf, as geometry.slab_inv); compares as ray_box, so a NaN from 0 * inf is ignored."""
+    """t cut by the slab lo - w <= n.(o + t d) <= hi + w in float64 (the OBB's: its per-node n.d may
+    cancel, float32 would lose its relative accuracy); no = n.o, nd = n.d, |nd| < TINY_ND counts as 0
+    and gives +-inf (as geometry.slab_inv); compares as ray_box, so a NaN from 0 * inf is ignored."""
     inv = wp.float64(INF)
     if wp.abs(nd) >= wp.float64(TINY_ND):
         inv = wp.float64(1.0) / nd
@@ -1763,18 +1772,32 @@ def sphere_enter(h: BvhHandle, ray: Ray, pre: BvRay, i: int, node: BvhNode, tmin
 
 @wp.func
 def dop14_enter(h: BvhHandle, ray: Ray, pre: BvRay, i: int, node: BvhNode, tmin: float, tmax: float) -> wp.vec2:
-    """The box (ray_box), then the four diagonal slabs, each widened by 4e (a projection on (+-1, +-1,
-    +-1) moves by 3e at most)."""
+    """The box (ray_box), then the four diagonal slabs in float32 as ray_box's slabs: the per-ray
+    projections come from float64 (pre), the slabs are widened by w = 4e, of which 3e is the position
+    error and e covers the float32 rounding of lo - w - n.o (< 2^-24 (6 (|o| + |v|) + 2 w) < 0.4 e);
+    t_far is padded by SLAB_PAD for the products' rounding; 0 * inf = NaN is ignored by the compares."""
     b = ray_box(ray, node.lo, node.hi, tmin, tmax)
     if not (b[0] <= b[1]):
         return b
     lo = h.bv[2 * i]
     hi = h.bv[2 * i + 1]
-    w = wp.float64(4.0) * pre.e
-    t = wp.vec2d(wp.float64(b[0]), wp.float64(b[1]))
+    t0 = b[0]
+    t1 = b[1]
     for a in range(DOP_AXES):
-        t = slab_clip(t, lo[a], hi[a], pre.no[a], pre.nd[a], w)
-    return interval_f32(t[0], t[1])
+        ta = (lo[a] - pre.w - pre.no[a]) * pre.inv_nd[a]
+        tb = (hi[a] + pre.w - pre.no[a]) * pre.inv_nd[a]
+        if ta > tb:
+            tmp = ta
+            ta = tb
+            tb = tmp
+        tb = tb * SLAB_PAD
+        if ta > t0:
+            t0 = ta
+        if tb < t1:
+            t1 = tb
+    if not (t0 <= t1):
+        return wp.vec2(INF, -INF)
+    return wp.vec2(t0, t1)
 
 
 @wp.func

@@ -267,23 +267,41 @@ def git_dirty():
         return None
 
 
-def run_record(script, argv, args, device):
-    """The head of a per-view bench script's JSON (bench/packets.py, bench/bv_kinds.py): the command,
-    Warp version, commit (and whether the tree was dirty), date, ray settings, device, load average."""
-    return {"command": f"python bench/{script} " + " ".join(argv if argv is not None else sys.argv[1:]),
-            "warp": wp.config.version, "commit": git_commit(), "commit_dirty": git_dirty(),
-            "date": time.strftime("%Y-%m-%d %H:%M"),
-            "width": args.width, "height": args.height, "views": args.views, "repeats": args.repeats,
-            "seed": args.seed, "device": str(device), "loadavg": list(os.getloadavg()), "scenes": []}
+def view_bench_parser(doc, scenes):
+    """The command line every per-view bench script shares (bench/packets.py, bench/bv_kinds.py); the
+    script adds its own options."""
+    ap = argparse.ArgumentParser(description=doc.split("\n")[0])
+    ap.add_argument("--scenes", nargs="+", default=scenes)
+    ap.add_argument("--views", type=int, default=2)
+    ap.add_argument("--width", type=int, default=256)
+    ap.add_argument("--height", type=int, default=192)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--out", default=None, help="JSON file (a .md of the tables beside it)")
+    return ap
 
 
-def write_record(result, md, out):
-    """The JSON at ``out`` and its markdown beside it (same name, .md)."""
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    with open(out, "w") as f:
-        json.dump(result, f, indent=1, default=float)
-    with open(os.path.splitext(out)[0] + ".md", "w") as f:
-        f.write(md)
+def run_view_bench(script, argv, args, device, bench_scene, markdown):
+    """A per-view bench script's run: the record (command, Warp version, commit and whether the tree
+    was dirty, date, ray settings, device, load average), ``bench_scene(spec, args, device)`` per
+    --scenes entry, its ``markdown(record)`` printed and, with --out, the JSON and the .md beside it."""
+    result = {"command": f"python bench/{script} " + " ".join(argv if argv is not None else sys.argv[1:]),
+              "warp": wp.config.version, "commit": git_commit(), "commit_dirty": git_dirty(),
+              "date": time.strftime("%Y-%m-%d %H:%M"),
+              "width": args.width, "height": args.height, "views": args.views, "repeats": args.repeats,
+              "seed": args.seed, "device": str(device), "loadavg": list(os.getloadavg()), "scenes": []}
+    for spec in args.scenes:
+        result["scenes"].append(bench_scene(spec, args, device))
+    md = markdown(result)
+    print(md)
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=1, default=float)
+        with open(os.path.splitext(args.out)[0] + ".md", "w") as f:
+            f.write(md)
+    return result
 
 
 def geomean(xs):

@@ -15,7 +15,6 @@ MRay/s, the ratio to the boxes, volume tests per ray (the traversal's node visit
 triangle tests per ray, and mismatches against the boxes (primary: t bit for bit and hit/miss;
 shadow: hit/miss), which must be 0."""
 
-import argparse
 import os
 import sys
 
@@ -144,24 +143,9 @@ def markdown(result):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--scenes", nargs="+", default=DEFAULT_SCENES)
-    ap.add_argument("--views", type=int, default=2)
-    ap.add_argument("--width", type=int, default=256)
-    ap.add_argument("--height", type=int, default=192)
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--out", default=None, help="JSON file (a .md of the tables beside it)")
-    args = ap.parse_args(argv)
+    args = B.view_bench_parser(__doc__, DEFAULT_SCENES).parse_args(argv)
     dev = wp.get_device(args.device)
-    result = B.run_record("bv_kinds.py", argv, args, dev)
-    for spec in args.scenes:
-        result["scenes"].append(bench_scene(spec, args, dev))
-    md = markdown(result)
-    print(md)
-    if args.out:
-        B.write_record(result, md, args.out)
+    B.run_view_bench("bv_kinds.py", argv, args, dev, bench_scene, markdown)
 
 
 if __name__ == "__main__":

@@ -19,7 +19,6 @@ against brute force (same triangle test). Timing: device arrays, after a warm-up
 Visits: per-ray = wide nodes visited per ray; packets: fetches = wide nodes the packet visited / its
 rays, boxes = ray_box4 tests per ray (one per node a ray is asked about)."""
 
-import argparse
 import os
 import statistics
 import sys
@@ -237,26 +236,12 @@ def markdown(result):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--scenes", nargs="+", default=DEFAULT_SCENES)
-    ap.add_argument("--views", type=int, default=2)
-    ap.add_argument("--width", type=int, default=256)
-    ap.add_argument("--height", type=int, default=192)
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--seed", type=int, default=1)
+    ap = B.view_bench_parser(__doc__, DEFAULT_SCENES)
     ap.add_argument("--bf-subset", type=int, default=200, help="rays per view and set checked against brute force")
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--out", default=None, help="JSON file")
     args = ap.parse_args(argv)
     dev = wp.get_device(args.device)
     wp.load_module(P._kernels(), device=dev)
-    result = B.run_record("packets.py", argv, args, dev)
-    for spec in args.scenes:
-        result["scenes"].append(bench_scene(spec, args, dev))
-    md = markdown(result)
-    print(md)
-    if args.out:
-        B.write_record(result, md, args.out)
+    B.run_view_bench("packets.py", argv, args, dev, bench_scene, markdown)
 
 
 if __name__ == "__main__":

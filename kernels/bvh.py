@@ -22,8 +22,8 @@ misses."""
 
 import warp as wp
 
-from .geometry import (BOX_SLACK_REL, INF, SLAB_PAD, Hit, Ray, Triangles, box_abs_max, empty_hit, make_ray, ray_box,
-                       ray_valid, test_prim, with_box_slack)
+from .geometry import (BOX_SLACK_REL, INF, SLAB_PAD, Hit, Ray, Triangles, box_abs_max, clip_slab, empty_hit, make_ray,
+                       ray_box, ray_valid, test_prim, with_box_slack)
 
 # no gradients through a build or a query: skip the backward kernels (compile time)
 wp.set_module_options({"enable_backward": False})
@@ -1554,7 +1554,7 @@ traverse_ordered = ordered_traversal(aabb_setup, aabb_enter)
 
 DOP_AXES = wp.constant(4)  # the diagonals (1, 1, 1), (1, 1, -1), (1, -1, 1), (-1, 1, 1) (diag_proj)
 F32_ROUND = wp.constant(2.0**-23)  # > float32's relative rounding error (2^-24)
-TINY_ND = wp.constant(2.0**-40)  # a smaller diagonal direction component counts as 0 (as TINY_DIR)
+TINY_ND = wp.constant(2.0**-40)  # a smaller n.d (diagonal, OBB axis) counts as 0 (as TINY_DIR)
 F64_SLACK = wp.constant(2.0**-40)  # of |o - c|: the float64 sphere test's own rounding
 OBB_SWEEPS = wp.constant(6)  # Jacobi sweeps of a 3x3 covariance: converged to float64 well before
 
@@ -1696,9 +1696,20 @@ class BvRay:
     d: wp.vec3d
     inv_dd: wp.float64  # 1 / |d|^2
     e: wp.float64  # the triangle tests' position error per axis (with_box_slack), rounded up
-    no: wp.vec4  # dop14: diag_proj(o) rounded to float32
-    inv_nd: wp.vec4  # dop14: 1 / diag_proj(d) (float64, then rounded); +inf where |diag_proj(d)| < TINY_ND
-    w: float  # dop14: the diagonal slabs' widening, 4e: a projection on (+-1, +-1, +-1) moves by 3e at most
+    # dop14, as Ray's o_lo, o_hi, inv_box for the four diagonals: diag_proj(o) + w, diag_proj(o) - w
+    # (w = 4e: a projection on (+-1, +-1, +-1) moves by 3e at most), 1 / diag_proj(d)
+    o_lo: wp.vec4
+    o_hi: wp.vec4
+    inv_nd: wp.vec4
+    w_obb: float  # obb: its slabs' widening, 3e (a unit axis: |n|_1 <= sqrt(3); the rest for rounding)
+
+
+@wp.func
+def slab_inv64(nd: wp.float64) -> float:
+    """1 / nd rounded to float32, +inf where |nd| < TINY_ND (as geometry.slab_inv for a direction)."""
+    if wp.abs(nd) >= wp.float64(TINY_ND):
+        return float(wp.float64(1.0) / nd)
+    return INF
 
 
 @wp.func
@@ -1709,15 +1720,16 @@ def bv_setup(h: BvhHandle, ray: Ray) -> BvRay:
     p.inv_dd = wp.float64(1.0) / wp.dot(p.d, p.d)  # d != 0 (ray_valid)
     m = wp.max(wp.max(wp.abs(ray.o[0]), wp.abs(ray.o[1])), wp.abs(ray.o[2]))
     p.e = (wp.float64(m) + wp.float64(h.abs_max)) * wp.float64(BOX_SLACK_REL) * wp.float64(1.01)
+    # diag_proj(o), diag_proj(d) from float64; |diag_proj(d)| < TINY_ND counts as 0 (as slab_inv)
     no = diag_proj(p.o)
     nd = diag_proj(p.d)
-    inv = wp.vec4(INF)
-    for a in range(DOP_AXES):
-        if wp.abs(nd[a]) >= wp.float64(TINY_ND):
-            inv[a] = float(wp.float64(1.0) / nd[a])
-    p.no = wp.vec4(float(no[0]), float(no[1]), float(no[2]), float(no[3]))
+    inv = wp.vec4(slab_inv64(nd[0]), slab_inv64(nd[1]), slab_inv64(nd[2]), slab_inv64(nd[3]))
+    w = wp.vec4(f32_up(wp.float64(4.0) * p.e))
+    o = wp.vec4(float(no[0]), float(no[1]), float(no[2]), float(no[3]))
+    p.o_lo = o + w
+    p.o_hi = o - w
     p.inv_nd = inv
-    p.w = f32_up(wp.float64(4.0) * p.e)
+    p.w_obb = f32_up(wp.float64(3.0) * p.e)
     return p
 
 
@@ -1727,29 +1739,6 @@ def interval_f32(t0: wp.float64, t1: wp.float64) -> wp.vec2:
     if not (t0 <= t1):
         return wp.vec2(INF, -INF)
     return wp.vec2(f32_down(t0), f32_up(t1))
-
-
-@wp.func
-def slab_clip(t: wp.vec2d, lo: float, hi: float, no: wp.float64, nd: wp.float64, w: wp.float64) -> wp.vec2d:
-    """t cut by the slab lo - w <= n.(o + t d) <= hi + w in float64 (the OBB's: its per-node n.d may
-    cancel, float32 would lose its relative accuracy); no = n.o, nd = n.d, |nd| < TINY_ND counts as 0
-    and gives +-inf (as geometry.slab_inv); compares as ray_box, so a NaN from 0 * inf is ignored."""
-    inv = wp.float64(INF)
-    if wp.abs(nd) >= wp.float64(TINY_ND):
-        inv = wp.float64(1.0) / nd
-    ta = (wp.float64(lo) - w - no) * inv
-    tb = (wp.float64(hi) + w - no) * inv
-    if ta > tb:
-        tmp = ta
-        ta = tb
-        tb = tmp
-    t0 = t[0]
-    t1 = t[1]
-    if ta > t0:
-        t0 = ta
-    if tb < t1:
-        t1 = tb
-    return wp.vec2d(t0, t1)
 
 
 @wp.func
@@ -1772,46 +1761,40 @@ def sphere_enter(h: BvhHandle, ray: Ray, pre: BvRay, i: int, node: BvhNode, tmin
 
 @wp.func
 def dop14_enter(h: BvhHandle, ray: Ray, pre: BvRay, i: int, node: BvhNode, tmin: float, tmax: float) -> wp.vec2:
-    """The box (ray_box), then the four diagonal slabs in float32 as ray_box's slabs: the per-ray
-    projections come from float64 (pre), the slabs are widened by w = 4e, of which 3e is the position
-    error and e covers the float32 rounding of lo - w - n.o (< 2^-24 (6 (|o| + |v|) + 2 w) < 0.4 e);
-    t_far is padded by SLAB_PAD for the products' rounding; 0 * inf = NaN is ignored by the compares."""
+    """The box (ray_box), then the four diagonal slabs in float32 as ray_box's slabs (clip_slab): the
+    per-ray projections come from float64 (bv_setup), the slabs are widened by w = 4e, of which 3e is
+    the position error and e covers the float32 rounding of lo - (n.o + w) (< 2^-24 (9 (|o| + |v|) +
+    2 w) < 0.6 e); t_far is padded for the products' rounding as ray_box pads it."""
     b = ray_box(ray, node.lo, node.hi, tmin, tmax)
     if not (b[0] <= b[1]):
         return b
     lo = h.bv[2 * i]
     hi = h.bv[2 * i + 1]
-    t0 = b[0]
-    t1 = b[1]
     for a in range(DOP_AXES):
-        ta = (lo[a] - pre.w - pre.no[a]) * pre.inv_nd[a]
-        tb = (hi[a] + pre.w - pre.no[a]) * pre.inv_nd[a]
-        if ta > tb:
-            tmp = ta
-            ta = tb
-            tb = tmp
-        tb = tb * SLAB_PAD
-        if ta > t0:
-            t0 = ta
-        if tb < t1:
-            t1 = tb
-    if not (t0 <= t1):
+        b = clip_slab(b, (lo[a] - pre.o_lo[a]) * pre.inv_nd[a], (hi[a] - pre.o_hi[a]) * pre.inv_nd[a])
+    if not (b[0] <= b[1]):
         return wp.vec2(INF, -INF)
-    return wp.vec2(t0, t1)
+    return b
 
 
 @wp.func
 def obb_enter(h: BvhHandle, ray: Ray, pre: BvRay, i: int, node: BvhNode, tmin: float, tmax: float) -> wp.vec2:
     """Three slabs on the node's own axes (xyz of bv[4i + k], lower ends in their w, upper ends in
-    bv[4i + 3]), each widened by 2e (a unit axis: |n|_1 <= sqrt(3)); the box is not tested."""
+    bv[4i + 3]), the box not tested: n.o and n.d in float64 (n.d may cancel: its reciprocal must keep
+    its relative accuracy), then clip_slab in float32 as the 14-DOP's; widened by 3e, of which sqrt(3) e
+    is the position error and the rest covers the rounding (< 2^-24 (6 (|o| + |v|) + 2 w) < 0.4 e)."""
     up = h.bv[4 * i + 3]
-    w = wp.float64(2.0) * pre.e
-    t = wp.vec2d(wp.float64(tmin), wp.float64(tmax * SLAB_PAD))
+    w = pre.w_obb
+    t = wp.vec2(tmin, tmax * SLAB_PAD)
     for k in range(3):
         a = h.bv[4 * i + k]
         n = vec3d_of(wp.vec3(a[0], a[1], a[2]))
-        t = slab_clip(t, a[3], up[k], wp.dot(n, pre.o), wp.dot(n, pre.d), w)
-    return interval_f32(t[0], t[1])
+        no = float(wp.dot(n, pre.o))
+        inv = slab_inv64(wp.dot(n, pre.d))
+        t = clip_slab(t, (a[3] - (no + w)) * inv, (up[k] - (no - w)) * inv)
+    if not (t[0] <= t[1]):
+        return wp.vec2(INF, -INF)
+    return t
 
 
 traverse_ordered_sphere = ordered_traversal(bv_setup, sphere_enter)

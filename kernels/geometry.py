@@ -355,6 +355,25 @@ def test_prim(tris: Triangles, ray: Ray, prim: int, tmin: float, best: Hit) -> H
 
 
 @wp.func
+def clip_slab(t: wp.vec2, ta: float, tb: float) -> wp.vec2:
+    """The interval t cut by one slab, entered and left at ta and tb (either order), t_far padded by
+    SLAB_PAD; a NaN (0 * inf) is ignored by the compares. ray_box's step per axis (and the BVH's
+    14-DOP diagonal slabs')."""
+    if ta > tb:
+        tmp = ta
+        ta = tb
+        tb = tmp
+    tb = tb * SLAB_PAD
+    t0 = t[0]
+    t1 = t[1]
+    if ta > t0:
+        t0 = ta
+    if tb < t1:
+        t1 = tb
+    return wp.vec2(t0, t1)
+
+
+@wp.func
 def ray_box(ray: Ray, bmin: wp.vec3, bmax: wp.vec3, tmin: float, tmax: float):
     """Slab test; returns (t0, t1) clipped to [tmin, tmax * SLAB_PAD], empty (t0 > t1) when missed.
     Precondition: ray_valid(ray) and 0 <= tmin <= tmax. Conservative in three ways:
@@ -366,23 +385,12 @@ def ray_box(ray: Ray, bmin: wp.vec3, bmax: wp.vec3, tmin: float, tmax: float):
       -inf / +inf, outside both are +inf of one sign; an origin on a face of a zero-width box gives
       0 * inf = NaN, which the compares ignore. With a finite 1e30, (bmax - o) * 1e30 = 0 clipped
       t_far to 0 for origins on the upper face."""
-    t0 = tmin
-    t1 = tmax * SLAB_PAD
+    t = wp.vec2(tmin, tmax * SLAB_PAD)
     for k in range(3):
-        ta = (bmin[k] - ray.o_lo[k]) * ray.inv_box[k]
-        tb = (bmax[k] - ray.o_hi[k]) * ray.inv_box[k]
-        if ta > tb:
-            tmp = ta
-            ta = tb
-            tb = tmp
-        tb = tb * SLAB_PAD
-        if ta > t0:
-            t0 = ta
-        if tb < t1:
-            t1 = tb
-    if not (t0 <= t1):  # a miss, or a NaN interval: one canonical empty result
+        t = clip_slab(t, (bmin[k] - ray.o_lo[k]) * ray.inv_box[k], (bmax[k] - ray.o_hi[k]) * ray.inv_box[k])
+    if not (t[0] <= t[1]):  # a miss, or a NaN interval: one canonical empty result
         return wp.vec2(INF, -INF)
-    return wp.vec2(t0, t1)
+    return t
 
 
 @wp.func

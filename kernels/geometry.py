@@ -357,8 +357,8 @@ def test_prim(tris: Triangles, ray: Ray, prim: int, tmin: float, best: Hit) -> H
 @wp.func
 def clip_slab(t: wp.vec2, ta: float, tb: float) -> wp.vec2:
     """The interval t cut by one slab, entered and left at ta and tb (either order), t_far padded by
-    SLAB_PAD; a NaN (0 * inf) is ignored by the compares. ray_box's step per axis (and the BVH's
-    14-DOP diagonal slabs')."""
+    SLAB_PAD; a NaN (0 * inf) is ignored by the compares. ray_box's step per axis (and that of the
+    BVH's 14-DOP and OBB slabs)."""
     if ta > tb:
         tmp = ta
         ta = tb

@@ -173,7 +173,8 @@ class BvhAccel(Accel):
                    + 2 * NODE_BYTES + 4 + 36 + 8)  # the kept nodes, order, triangles; sizes, dfs
         if self.keeps_wide():
             per_tri += 2 * WIDE_NODE_BYTES + 16 + 2 * 52  # wide nodes (<= interior binary nodes) and a copy; scratch
-        per_tri += 2 * (BOUNDING_VOLUMES[self.param("bounding_volume")][2] + 8)  # node volumes and slot ranges
+        if self.param("bounding_volume") != "aabb":
+            per_tri += 2 * (BOUNDING_VOLUMES[self.param("bounding_volume")][2] + 8)  # node volumes, slot ranges
         if self.param("builder") in BOTTOM_UP or self.param("reinsert_passes") > 0:
             per_tri += (2 * 44 + 4  # the pointer tree (2n nodes: box, children, parent, leaf range), plist
                         + 16 + 2 * 4 + 5 * 4  # Morton keys and values; cluster lists; per-pass flags and scans

@@ -15,8 +15,11 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/python bench/benchmark.py --views 4 --no-variants --png --out out/demo
 
+# test workers: one per core of the 2-core machines (each worker holds its own build cache)
+JOBS ?= 2
+
 test: $(STAMP)
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n $(JOBS) --dist loadfile tests
 
 clean:
 	rm -rf $(VENV) out

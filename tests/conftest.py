@@ -207,26 +207,26 @@ _user_kernels = {}
 
 def user_trace_kernel(handle_type, closest, anyhit):
     """What a user writes: a kernel of their own module (Warp's default options) calling a structure's
-    closest-hit and any-hit @wp.func on its handle: (h, o, d, t, prim, occluded) per ray, interval
-    [0, 1e30)."""
+    closest-hit and any-hit @wp.func on its handle: (h, o, d, tmax, t, prim, occluded), interval
+    [0, tmax) per ray."""
     key = (handle_type, closest, anyhit)
     if key not in _user_kernels:
 
         @wp.kernel(module="unique")
-        def shade(h: handle_type, o: wp.array(dtype=wp.vec3), d: wp.array(dtype=wp.vec3),
+        def shade(h: handle_type, o: wp.array(dtype=wp.vec3), d: wp.array(dtype=wp.vec3), tmax: float,
                   t: wp.array(dtype=float), prim: wp.array(dtype=int), occluded: wp.array(dtype=int)):
             i = wp.tid()
-            r = closest(h, o[i], d[i], 0.0, 1.0e30)
+            r = closest(h, o[i], d[i], 0.0, tmax)
             t[i] = r.t
             prim[i] = r.prim
-            a = anyhit(h, o[i], d[i], 0.0, 1.0e30)
+            a = anyhit(h, o[i], d[i], 0.0, tmax)
             occluded[i] = wp.where(a.prim != -1, 1, 0)
 
         _user_kernels[key] = shade
     return _user_kernels[key]
 
 
-def run_user_kernel(accel, o, d, closest=None, anyhit=None):
+def run_user_kernel(accel, o, d, closest=None, anyhit=None, tmax=1.0e30):
     """(t, prim, occluded) numpy from user_trace_kernel on accel's handle; the funcs default to
     accel.query_funcs()."""
     if closest is None:
@@ -234,7 +234,7 @@ def run_user_kernel(accel, o, d, closest=None, anyhit=None):
     n = len(o)
     t, prim, occ = wp.empty(n, dtype=float), wp.empty(n, dtype=int), wp.empty(n, dtype=int)
     wp.launch(user_trace_kernel(accel.handle_type, closest, anyhit), n,
-              [accel.handle, wp.array(o, dtype=wp.vec3), wp.array(d, dtype=wp.vec3), t, prim, occ])
+              [accel.handle, wp.array(o, dtype=wp.vec3), wp.array(d, dtype=wp.vec3), float(tmax), t, prim, occ])
     return t.numpy(), prim.numpy(), occ.numpy()
 
 

@@ -10,7 +10,7 @@ import warp as wp
 import warp_accel as wa
 from warp_accel.scenes.procedural import icosphere
 
-from conftest import assert_finds_what_its_test_finds, build_cached, kind_variants
+from conftest import assert_finds_what_its_test_finds, build_cached, kind_variants, run_user_kernel
 
 GRIDS = ["uniform_grid", "two_level_grid", "irregular_grid"]
 GRID_VARIANTS = kind_variants(GRIDS)
@@ -107,29 +107,15 @@ USER_QUERIES = {
     "two_level_grid": ("two_level_grid", "two_level_grid_closest_hit", "two_level_grid_any_hit"),
     "irregular_grid": ("irregular_grid", "irregular_grid_closest_hit", "irregular_grid_any_hit"),
 }
-_user_kernels = {}
 
 
-def user_kernel(accel):
-    kind = accel.kind
-    if kind not in _user_kernels:
-        import importlib
+def named_queries(kind):
+    """The kind's module-level closest/any-hit @wp.funcs (what a user imports)."""
+    import importlib
 
-        mod_name, closest_name, any_name = USER_QUERIES[kind]
-        mod = importlib.import_module(f"warp_accel.kernels.{mod_name}")
-        handle_type, closest, anyhit = accel.handle_type, getattr(mod, closest_name), getattr(mod, any_name)
-
-        @wp.kernel(module="unique")
-        def query(g: handle_type, o: wp.array(dtype=wp.vec3), d: wp.array(dtype=wp.vec3),
-                  t: wp.array(dtype=float), p: wp.array(dtype=int), a: wp.array(dtype=int)):
-            i = wp.tid()
-            h = closest(g, o[i], d[i], 0.0, 1.0e38)
-            t[i] = h.t
-            p[i] = h.prim
-            a[i] = wp.where(anyhit(g, o[i], d[i], 0.0, 1.0e38).prim >= 0, 1, 0)
-
-        _user_kernels[kind] = query
-    return _user_kernels[kind]
+    mod_name, closest_name, any_name = USER_QUERIES[kind]
+    mod = importlib.import_module(f"warp_accel.kernels.{mod_name}")
+    return getattr(mod, closest_name), getattr(mod, any_name)
 
 
 @pytest.mark.parametrize("kind", GRIDS)
@@ -146,15 +132,11 @@ def test_user_kernel_any_direction_length(kind, plane_scene):
     acc = build_cached(plane_scene, kind, "cpu")
     for e in (-100, -40, 0, 40, 100):
         s = np.float32(2.0**e)
-        t = wp.empty(len(o), dtype=float)
-        p = wp.empty(len(o), dtype=int)
-        a = wp.empty(len(o), dtype=int)
-        wp.launch(user_kernel(acc), len(o), [acc.handle, wp.array(o, dtype=wp.vec3), wp.array(d * s, dtype=wp.vec3),
-                                              t, p, a])
-        hit = p.numpy() >= 0
+        t, p, a = run_user_kernel(acc, o, d * s, *named_queries(kind), tmax=1.0e38)
+        hit = p >= 0
         assert np.array_equal(hit, ref.hit), e
-        assert np.array_equal(a.numpy() == 1, ref.hit), e
-        np.testing.assert_array_equal(t.numpy()[hit] * s, ref.t[hit])
+        assert np.array_equal(a == 1, ref.hit), e
+        np.testing.assert_array_equal(t[hit] * s, ref.t[hit])
 
 
 # ---------------------------------------------------------------- sizes past int32 (issue 11)

@@ -11,7 +11,7 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 from .geometry import (BOX_SLACK_REL, INF, Hit, Ray, Triangles, box_abs_max, empty_hit, grid_box, grid_plane,
-                       intersect_triangle, ray_box, triangle_box_overlap)
+                       intersect_triangle, ray_box, ray_valid, triangle_box_overlap)
 
 # ---------------------------------------------------------------- scene box, padding, resolution
 # Padding of the scene box, per side and axis, the largest of: a fraction of the axis (no geometry on
@@ -687,3 +687,18 @@ def grid_walk_begin(lo: wp.vec3, cs: wp.vec3, ics: wp.vec3, res: wp.vec3i, ray: 
     if sweep_too_wide(rho, ics, res, float(res[0]) * float(res[1]) * float(res[2])):
         return 1, w, rho, span[1]
     return 2, fat_walk_start(lo, cs, ics, res, ray, rho, span[0], stride, max_steps), rho, span[1]
+
+
+@wp.func
+def grid_walk_open(tris: Triangles, lo: wp.vec3, cs: wp.vec3, ics: wp.vec3, res: wp.vec3i, max_steps: int, ray: Ray,
+                   tmin: float, tmax: float, any_hit: int):
+    """grid_walk_begin for a grid whose cells are numbered x fastest, with the answers that need no walk:
+    (walking, walk, rho, t_exit, hit); not walking: hit is the result (an invalid ray or interval or a
+    miss of the grid box: empty; a sweep too wide: every triangle tested)."""
+    if not ray_valid(ray) or not (tmin <= tmax):
+        return False, FatWalk(), 0.0, 0.0, empty_hit()
+    state, w, rho, t_exit = grid_walk_begin(lo, cs, ics, res, ray, tmin, tmax, wp.vec3i(1, res[0], res[0] * res[1]),
+                                            max_steps)
+    if state == 1:
+        return False, w, rho, t_exit, all_triangles(tris, ray, tmin, tmax, any_hit)
+    return state == 2, w, rho, t_exit, empty_hit()

@@ -19,8 +19,8 @@ unique cells (head flags -> scan: M) -> slot of each cell -> sort cells by slot 
 
 import warp as wp
 
-from .geometry import Hit, Ray, Triangles, empty_hit, ray_queries, ray_valid
-from .grid import all_triangles, fat_walk_next, grid_walk_begin, refs_hit, walk_result
+from .geometry import Hit, Ray, Triangles, ray_queries
+from .grid import fat_walk_next, grid_walk_open, refs_hit, walk_result
 
 wp.set_module_options({"enable_backward": False})
 
@@ -200,16 +200,10 @@ def hashed_grid_query(g: HashedGrid, ray: Ray, tmin: float, tmax: float, any_hit
     """The uniform grid's conservative 3D-DDA (grid.FatWalk: every cell the ray widened to a small cube
     touches, nearest first, until the next entry time is >= the best t); each cell is looked up in the
     hash table, an empty one costs one bucket scan."""
-    best = empty_hit()
-    if not ray_valid(ray) or not (tmin <= tmax):
-        return best
-    rx = g.res[0]
-    state, w, rho, t_exit = grid_walk_begin(g.lo, g.cell_size, g.inv_cell_size, g.res, ray, tmin, tmax,
-                                            wp.vec3i(1, rx, rx * g.res[1]), g.max_steps)
-    if state == 0:
-        return best
-    if state == 1:
-        return all_triangles(g.tris, ray, tmin, tmax, any_hit)
+    walking, w, rho, t_exit, early = grid_walk_open(g.tris, g.lo, g.cell_size, g.inv_cell_size, g.res,
+                                                    g.max_steps, ray, tmin, tmax, any_hit)
+    if not walking:
+        return early
 
     best_t = tmax
     best_p = int(-1)

@@ -14,9 +14,9 @@ the search (design note 3.2).
 
 import warp as wp
 
-from .geometry import INF, Hit, Ray, Triangles, empty_hit, intersect_triangle, ray_queries, ray_valid
+from .geometry import INF, Hit, Ray, Triangles, intersect_triangle, ray_queries
 from .distance_field import jump_time, walk_next_or_jump
-from .grid import all_triangles, fat_walk_next, grid_walk_begin, walk_result
+from .grid import fat_walk_next, grid_walk_open, walk_result
 
 # direct-mapped mailbox: slot = prim & (MAILBOX_SIZE - 1); a power of two
 MAILBOX_SIZE = 8
@@ -65,16 +65,10 @@ def make_uniform_grid_query(distance_field: bool):
         ray touches is visited once, in the order its leading face reaches them; the walk stops once the
         next entry time is >= the best t. With the distance field an empty cell of clearance >= 2 makes
         the walk jump over the empty cube around it (distance_field.py)."""
-        best = empty_hit()
-        if not ray_valid(ray) or not (tmin <= tmax):
-            return best
-        rx = g.res[0]
-        state, w, rho, t_exit = grid_walk_begin(g.lo, g.cell_size, g.inv_cell_size, g.res, ray, tmin, tmax,
-                                                wp.vec3i(1, rx, rx * g.res[1]), g.max_steps)
-        if state == 0:
-            return best
-        if state == 1:
-            return all_triangles(g.tris, ray, tmin, tmax, any_hit)
+        walking, w, rho, t_exit, early = grid_walk_open(g.tris, g.lo, g.cell_size, g.inv_cell_size, g.res,
+                                                        g.max_steps, ray, tmin, tmax, any_hit)
+        if not walking:
+            return early
 
         best_t = tmax
         best_p = int(-1)

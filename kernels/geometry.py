@@ -98,6 +98,21 @@ def direction_scale(d: wp.vec3) -> float:
 
 
 @wp.func
+def dominant_axis(d: wp.vec3) -> int:
+    """The axis of the largest |d| component, ties to the lower axis: the watertight test's kz
+    (make_ray) and ray classification's cube face."""
+    ax = wp.abs(d[0])
+    ay = wp.abs(d[1])
+    az = wp.abs(d[2])
+    k = int(0)
+    if ay > ax and ay >= az:
+        k = 1
+    elif az > ax and az > ay:
+        k = 2
+    return k
+
+
+@wp.func
 def make_ray(o: wp.vec3, d: wp.vec3) -> Ray:
     r = Ray()
     r.o = o
@@ -105,14 +120,7 @@ def make_ray(o: wp.vec3, d: wp.vec3) -> Ray:
     r.inv_d = wp.vec3(safe_inv(d[0]), safe_inv(d[1]), safe_inv(d[2]))
     r.inv_box = wp.vec3(slab_inv(d[0]), slab_inv(d[1]), slab_inv(d[2]))
     r = with_box_slack(r, 0.0)
-    ax = wp.abs(d[0])
-    ay = wp.abs(d[1])
-    az = wp.abs(d[2])
-    kz = int(0)
-    if ay > ax and ay >= az:
-        kz = 1
-    elif az > ax and az > ay:
-        kz = 2
+    kz = dominant_axis(d)
     kx = (kz + 1) % 3
     ky = (kx + 1) % 3
     if d[kz] < 0.0:

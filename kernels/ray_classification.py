@@ -3,7 +3,7 @@ of rays on a built BVH: each ray is a 5D point (direction cube face, its (u, v) 
 3D origin), the batch is grouped into 5D cells, every occupied cell gets the candidate triangles of
 its beam, and each ray tests only its cell's candidates.
 
-Cells: face f = 2 k + (d_k < 0) for the dominant axis k of d (ties as make_ray's kz), (u, v) =
+Cells: face f = 2 k + (d_k < 0) for the dominant axis k of d (geometry.dominant_axis, make_ray's kz), (u, v) =
 (d_i, d_j) / |d_k| (i = (k + 1) % 3, j = (k + 2) % 3, both in [-1, 1]) in a D x D grid on the face,
 the origin in an R^3 grid over the BVH's root box (origins outside clamp to a boundary cell). The
 key only groups rays; nothing below relies on a ray lying inside its nominal cell.
@@ -32,9 +32,9 @@ differ, as for the BVH); any-hit stops at the first hit. The assumption behind e
 
 import warp as wp
 
-from .bvh import BvhHandle, Bvh4Node, bvh_any_hit, bvh_closest_hit, bvh_ray, finish
-from .geometry import (BOX_SLACK_REL, Hit, direction_scale, empty_hit, ray_flag, ray_interval, ray_valid,
-                       record_bad_ray, test_prim)
+from .bvh import BvhHandle, bvh_any_hit, bvh_closest_hit, bvh_ray, finish
+from .geometry import (BOX_SLACK_REL, direction_scale, dominant_axis, empty_hit, ray_flag, ray_interval,
+                       ray_valid, record_bad_ray, test_prim)
 from .light_buffer import slot_vertices
 
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
@@ -53,20 +53,6 @@ class ClassifyGrid:
     res: int  # R: origin cells per axis
     dres: int  # D: (u, v) cells per face axis
     invalid_key: int  # 6 D^2 R^3: the key of invalid rays (they walk the BVH)
-
-
-@wp.func
-def dominant_axis(d: wp.vec3) -> int:
-    """make_ray's kz: the axis of the largest |d| component, ties as there."""
-    ax = wp.abs(d[0])
-    ay = wp.abs(d[1])
-    az = wp.abs(d[2])
-    k = int(0)
-    if ay > ax and ay >= az:
-        k = 1
-    elif az > ax and az > ay:
-        k = 2
-    return k
 
 
 @wp.func

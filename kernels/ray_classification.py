@@ -32,7 +32,7 @@ differ, as for the BVH); any-hit stops at the first hit. The assumption behind e
 
 import warp as wp
 
-from .bvh import BvhHandle, bvh_any_hit, bvh_closest_hit, bvh_ray, finish
+from .bvh import BvhHandle, bvh_any_hit, bvh_closest_hit, bvh_ray, f32_down, finish
 from .geometry import (BOX_SLACK_REL, direction_scale, dominant_axis, empty_hit, ray_flag, ray_interval,
                        ray_valid, record_bad_ray, test_prim)
 from .light_buffer import slot_vertices
@@ -44,6 +44,7 @@ UV_PAD = wp.constant(wp.float64(1.0e-12))  # of a float64 quotient d_i / |d_k| i
 STACK = wp.constant(128)
 StackI = wp.types.vector(length=128, dtype=wp.int32)
 FALLBACK = wp.constant(-1)
+ENTRY_PAD = wp.constant(wp.float64(1.0 + 2.0**-16))  # of t |d_k| against a candidate's entry s
 
 
 @wp.struct
@@ -171,8 +172,9 @@ def product_range(s0: wp.float64, s1: wp.float64, u0: wp.float64, u1: wp.float64
 
 
 @wp.func
-def beam_box(b: Beam, lo: wp.vec3d, hi: wp.vec3d) -> bool:
-    """May a point o + s w (s >= 0) of the beam lie in the box [lo, hi] widened by b.e?"""
+def beam_entry(b: Beam, lo: wp.vec3d, hi: wp.vec3d) -> wp.float64:
+    """A lower bound of s over the points o + s w (s >= 0) of the beam in the box [lo, hi] widened
+    by b.e; -1 when there are none."""
     k = b.face // 2
     i = (k + 1) % 3
     j = (k + 2) % 3
@@ -187,13 +189,16 @@ def beam_box(b: Beam, lo: wp.vec3d, hi: wp.vec3d) -> bool:
         s0 = b.olo[k] - bhi[k]
         s1 = b.ohi[k] - blo[k]
     s0 = wp.max(s0, wp.float64(0.0))
+    miss = wp.float64(-1.0)
     if not (s0 <= s1):
-        return False
+        return miss
     pu = product_range(s0, s1, b.uv[0], b.uv[1])
     if not (b.olo[i] + pu[0] <= bhi[i] and b.ohi[i] + pu[1] >= blo[i]):
-        return False
+        return miss
     pv = product_range(s0, s1, b.uv[2], b.uv[3])
-    return b.olo[j] + pv[0] <= bhi[j] and b.ohi[j] + pv[1] >= blo[j]
+    if not (b.olo[j] + pv[0] <= bhi[j] and b.ohi[j] + pv[1] >= blo[j]):
+        return miss
+    return s0
 
 
 @wp.func
@@ -208,13 +213,15 @@ def slot_box(h: BvhHandle, s: int):
 
 
 @wp.func
-def gather(h: BvhHandle, b: Beam, cap: int, write: int, base: int, out: wp.array(dtype=int)) -> int:
-    """Walks the wide tree with the beam: the number of candidate slots (written to out[base:] when
-    write != 0), or -1 when they exceed cap or the stack overflows."""
+def gather(h: BvhHandle, b: Beam, cap: int, write: int, base: int, out: wp.array(dtype=int),
+           entry: wp.array(dtype=float)) -> int:
+    """Walks the wide tree with the beam: the number of candidate slots (written to out[base:], their
+    beam_entry rounded down to entry[base:], when write != 0), or -1 when they exceed cap or the
+    stack overflows."""
     count = int(0)
     if h.num_wnodes == 0:
         return count
-    if not beam_box(b, wp.vec3d(h.root_lo), wp.vec3d(h.root_hi)):
+    if beam_entry(b, wp.vec3d(h.root_lo), wp.vec3d(h.root_hi)) < wp.float64(0.0):
         return count
     st = StackI()
     sp = int(1)
@@ -228,11 +235,13 @@ def gather(h: BvhHandle, b: Beam, cap: int, write: int, base: int, out: wp.array
             first = v >> h.leaf_bits
             for s in range(first, first + (v & mask) + 1):
                 lo, hi = slot_box(h, s)
-                if beam_box(b, lo, hi):
+                e0 = beam_entry(b, lo, hi)
+                if e0 >= wp.float64(0.0):
                     if count >= cap:
                         return FALLBACK
                     if write != 0:
                         out[base + count] = s
+                        entry[base + count] = f32_down(e0)
                     count += 1
         else:
             node = h.wnodes[cur]
@@ -240,7 +249,7 @@ def gather(h: BvhHandle, b: Beam, cap: int, write: int, base: int, out: wp.array
                 if node.count[c] >= 0:
                     lo = wp.vec3d(wp.float64(node.lo_x[c]), wp.float64(node.lo_y[c]), wp.float64(node.lo_z[c]))
                     hi = wp.vec3d(wp.float64(node.hi_x[c]), wp.float64(node.hi_y[c]), wp.float64(node.hi_z[c]))
-                    if beam_box(b, lo, hi):
+                    if beam_entry(b, lo, hi) >= wp.float64(0.0):
                         if sp >= STACK:
                             return FALLBACK
                         st[sp] = node.ref[c]
@@ -251,14 +260,15 @@ def gather(h: BvhHandle, b: Beam, cap: int, write: int, base: int, out: wp.array
 @wp.kernel
 def count_candidates(g: ClassifyGrid, h: BvhHandle, keys: wp.array(dtype=int), vals: wp.array(dtype=int),
                      origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
-                     first: wp.array(dtype=int), cap: int, counts: wp.array(dtype=int), sizes: wp.array(dtype=int)):
+                     first: wp.array(dtype=int), cap: int, counts: wp.array(dtype=int), sizes: wp.array(dtype=int),
+                     empty_f: wp.array(dtype=float)):
     """counts[c]: cell c's candidates (-1: its rays walk the BVH); sizes[c] = max(counts[c], 0)."""
     c = wp.tid()
     j0 = first[c]
     n = int(FALLBACK)
     if keys[j0] != g.invalid_key:
         b = beam_of(g, h, keys, vals, origins, directions, j0, first[c + 1])
-        n = gather(h, b, cap, 0, 0, counts)
+        n = gather(h, b, cap, 0, 0, counts, empty_f)
     counts[c] = n
     sizes[c] = wp.max(n, 0)
 
@@ -273,23 +283,48 @@ def cut_to_budget(sizes: wp.array(dtype=int), offsets: wp.array(dtype=int), budg
         counts[c] = FALLBACK
 
 
+@wp.func
+def sort_segment(entry: wp.array(dtype=float), cands: wp.array(dtype=int), base: int, n: int):
+    """Shell sort (Knuth's gaps 1, 4, 13, ...) of entry[base:base + n] ascending, cands alongside."""
+    gap = int(1)
+    while gap < n // 3:
+        gap = 3 * gap + 1
+    while gap > 0:
+        for i in range(base + gap, base + n):
+            ke = entry[i]
+            kc = cands[i]
+            j = i
+            while j >= base + gap:
+                if entry[j - gap] <= ke:
+                    break
+                entry[j] = entry[j - gap]
+                cands[j] = cands[j - gap]
+                j -= gap
+            entry[j] = ke
+            cands[j] = kc
+        gap = gap // 3
+
+
 @wp.kernel
 def emit_candidates(g: ClassifyGrid, h: BvhHandle, keys: wp.array(dtype=int), vals: wp.array(dtype=int),
                     origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
                     first: wp.array(dtype=int), counts: wp.array(dtype=int), offsets: wp.array(dtype=int),
-                    cands: wp.array(dtype=int)):
+                    cands: wp.array(dtype=int), entry: wp.array(dtype=float)):
+    """Cell c's candidate slots, nearest beam entry first (Arvo & Kirk's sorted candidate lists)."""
     c = wp.tid()
-    if counts[c] <= 0:
+    n = counts[c]
+    if n <= 0:
         return
     j0 = first[c]
     b = beam_of(g, h, keys, vals, origins, directions, j0, first[c + 1])
-    gather(h, b, counts[c], 1, offsets[c], cands)
+    gather(h, b, n, 1, offsets[c], cands, entry)
+    sort_segment(entry, cands, offsets[c], n)
 
 
 @wp.kernel
 def trace_cells(h: BvhHandle, vals: wp.array(dtype=int), n_rays: int, first: wp.array(dtype=int), cells: int,
                 counts: wp.array(dtype=int), offsets: wp.array(dtype=int), cands: wp.array(dtype=int),
-                origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
+                entry: wp.array(dtype=float), origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
                 tmins: wp.array(dtype=float), tmaxs: wp.array(dtype=float), tmin_s: float, tmax_s: float,
                 any_hit: int, first_block: int, stride: int, out_t: wp.array(dtype=float),
                 out_prim: wp.array(dtype=int), out_u: wp.array(dtype=float), out_v: wp.array(dtype=float),
@@ -333,7 +368,13 @@ def trace_cells(h: BvhHandle, vals: wp.array(dtype=int), n_rays: int, first: wp.
             r.t = t[1] / s
             r.cost = 1
             base = offsets[c]
+            # s of a point o + t d is t |d_k|; a candidate entered at s >= entry[q] reports t >= about
+            # entry[q] / |d_k| (to the triangle test's 2^-20): once that exceeds the best t (or
+            # tmax), no later candidate can hit closer (ENTRY_PAD: a wide margin)
+            dk = wp.float64(wp.abs(d[dominant_axis(d)])) * ENTRY_PAD
             for q in range(base, base + n):
+                if wp.float64(r.t) * dk < wp.float64(entry[q]):
+                    break
                 r = test_prim(h.tris, ray, cands[q], tmin, r)
                 if any_hit != 0 and r.prim >= 0:
                     break

@@ -13,7 +13,7 @@ import pytest
 import warp_accel as wa
 from warp_accel import rays as R
 from warp_accel.params import BudgetError
-from warp_accel.ray_classification import cell_bytes, classify_and_trace, ray_bytes
+from warp_accel.ray_classification import REF_BYTES, cell_bytes, classify_and_trace, ray_bytes
 from warp_accel.scenes.procedural import make_scene
 
 from conftest import build_cached
@@ -49,7 +49,7 @@ def assert_exact(sc, o, d, tmin=0.0, tmax=np.inf, ref_kind="brute_force", **kw):
             out = hits
         st = hits.stats
         assert st["rays"] == len(np.asarray(o).reshape(-1, 3))
-        assert st["memory_bytes"] == ray_bytes(st["rays"]) + cell_bytes(st["cells"]) + 4 * st["references"]
+        assert st["memory_bytes"] == ray_bytes(st["rays"]) + cell_bytes(st["cells"]) + REF_BYTES * st["references"]
         assert 0 <= st["fallback_rays"] <= st["rays"]
         assert np.count_nonzero(hits.cell.reshape(-1) < 0) == st["fallback_rays"]
     return out
@@ -139,7 +139,7 @@ def test_tiny_budget_falls_back_exactly():
     assert hits.stats["references"] == 0 and hits.stats["fallback_rays"] > st["fallback_rays"]
     # a global budget for half the references: a suffix of the cells falls back, memory within it
     fixed = ray_bytes(st["rays"]) + cell_bytes(st["cells"])
-    budget = fixed + 4 * (st["references"] // 2)
+    budget = fixed + REF_BYTES * (st["references"] // 2)
     hits = assert_exact(sc, do, dd, max_memory_bytes=budget)
     assert hits.stats["memory_bytes"] <= budget
     assert 0 < hits.stats["references"] <= st["references"] // 2

@@ -34,6 +34,7 @@ from .packets import check_accel
 from .params import check_budget
 
 MAX_KEYS = 2**31 - 2  # 6 D^2 R^3 + 1 keys must fit the int32 sort
+REF_BYTES = 8  # per candidate reference: its BVH leaf slot and its beam entry (float32)
 
 
 @dataclass
@@ -155,20 +156,22 @@ def classify_and_trace_device(accel, o, d, t0, t1, any_hit, out, resolution=4, d
     counts = wp.empty(cells, dtype=int, device=dev)
     sizes = wp.empty(cells, dtype=int, device=dev)
     offsets = wp.empty(cells, dtype=int, device=dev)
-    wp.launch(RK.count_candidates, cells, [g, h, keys, vals, o, d, first, cap, counts, sizes], device=dev)
+    wp.launch(RK.count_candidates, cells, [g, h, keys, vals, o, d, first, cap, counts, sizes,
+                                           wp.empty(0, dtype=float, device=dev)], device=dev)
     wp.utils.array_scan(sizes, offsets, inclusive=False)
     times["count"] = time.perf_counter() - t
     t = time.perf_counter()
     sz = sizes.numpy()
     want = int(sz.sum())
-    ref_budget = max(0, (budget - mem) // 4)
+    ref_budget = max(0, (budget - mem) // REF_BYTES)
     if want > ref_budget:  # the cells past the budget walk the BVH (a suffix: offsets stay valid)
         wp.launch(RK.cut_to_budget, cells, [sizes, offsets, min(ref_budget, 2**31 - 1), counts], device=dev)
     cnt = counts.numpy()
     refs = int(np.maximum(cnt, 0).sum())
-    mem += 4 * refs
+    mem += REF_BYTES * refs
     cands = wp.empty(refs, dtype=int, device=dev)
-    wp.launch(RK.emit_candidates, cells, [g, h, keys, vals, o, d, first, counts, offsets, cands], device=dev)
+    entry = wp.empty(refs, dtype=float, device=dev)
+    wp.launch(RK.emit_candidates, cells, [g, h, keys, vals, o, d, first, counts, offsets, cands, entry], device=dev)
     wp.synchronize_device(dev)
     times["emit"] = time.perf_counter() - t
     classify_s = time.perf_counter() - t_start
@@ -179,7 +182,7 @@ def classify_and_trace_device(accel, o, d, t0, t1, any_hit, out, resolution=4, d
 
     def launch(first_block, stride, count):
         wp.launch(RK.trace_cells, count * block,
-                  [h, vals, n, first, cells, counts, offsets, cands, o, d, a0, a1, s0, s1, flag, first_block, stride,
+                  [h, vals, n, first, cells, counts, offsets, cands, entry, o, d, a0, a1, s0, s1, flag, first_block, stride,
                    out["t"], out["prim"], out["u"], out["v"], out["cost"], out["tests"], ray_cell, flags],
                   device=dev)
 

@@ -31,7 +31,7 @@ from warp_accel import rays as R  # noqa: E402
 from warp_accel import ray_classification as RC  # noqa: E402
 
 DEFAULT_SCENES = ["contemporary_bathroom", "stanford_bunny", "sibenik"]
-DEFAULT_SETTINGS = ["4,4,2048", "8,8,2048"]
+DEFAULT_SETTINGS = ["4,4,2048", "8,8,256", "12,8,128"]
 
 
 def parse_setting(s):

@@ -80,8 +80,8 @@ def cell_bytes(cells: int) -> int:
     return 4 * (cells + 1) + 4 * 3 * cells
 
 
-def classify_and_trace(accel, origins, directions, tmin=0.0, tmax=np.inf, any_hit=False, resolution=4,
-                       direction_resolution=4, max_candidates=2048, max_memory_bytes=2**30, threads=None,
+def classify_and_trace(accel, origins, directions, tmin=0.0, tmax=np.inf, any_hit=False, resolution=8,
+                       direction_resolution=8, max_candidates=256, max_memory_bytes=2**30, threads=None,
                        validate=True) -> ClassifiedHits:
     """Classifies the batch and traces it (see the module doc); ``accel``: a 'bvh' build (4-wide
     tree). ``resolution``: origin cells per axis (R); ``direction_resolution``: (u, v) cells per
@@ -103,8 +103,8 @@ def classify_and_trace(accel, origins, directions, tmin=0.0, tmax=np.inf, any_hi
     return ClassifiedHits(**vars(hits), stats=stats, cell=cells)
 
 
-def classify_and_trace_device(accel, o, d, t0, t1, any_hit, out, resolution=4, direction_resolution=4,
-                              max_candidates=2048, max_memory_bytes=2**30, threads=None, flags=None):
+def classify_and_trace_device(accel, o, d, t0, t1, any_hit, out, resolution=8, direction_resolution=8,
+                              max_candidates=256, max_memory_bytes=2**30, threads=None, flags=None):
     """Rays already on the device (flat vec3 arrays; t0/t1 per-ray arrays or scalars) into ``out``
     (t, prim, u, v, cost, tests arrays). No validation unless ``flags`` (new_bad_ray_record) is
     given. Returns (stats, per-ray cell wp.array). What the benchmark times."""

@@ -29,6 +29,7 @@ SECTIONS = {
     "instances": ("docs/instances.json", "instances", lambda m, d: m.markdown(d)),
     "packets": ("docs/packets.json", "packets", lambda m, d: m.markdown(d)),
     "bv_kinds": ("docs/bv_kinds.json", "bv_kinds", lambda m, d: m.markdown(d)),
+    "ray_classification": ("docs/ray_classification.json", "ray_classification", lambda m, d: m.markdown(d)),
 }
 def _no_title(md):
     """A standalone report's markdown inside a README section: its top-level title dropped."""

@@ -24,9 +24,12 @@ of the cell is a candidate. The BVH's wide nodes are walked with the same test (
 the box: a node box contains its triangles' boxes), so a cell costs one beam traversal of the tree.
 
 A cell whose candidates exceed max_candidates (or whose walk overflows the local stack, or that
-holds invalid rays) is marked -1: its rays take the BVH's own traversal. Results: the nearest of
-the cell's candidates by test_prim (t identical to brute force's; the prim of equal-t ties may
-differ, as for the BVH); any-hit stops at the first hit. The assumption behind e is the BVH's own
+holds invalid rays) is marked -1: its rays take the BVH's own traversal. Each list is sorted by
+its candidates' beam entry (the lower bound s0 of s above, rounded down to float32); a ray tests
+them in that order and stops at the first entry beyond t_best |d_k| (1 + 2^-16): a hit the test
+reports lies at a true s >= that entry, and its t is within 2^-20 of s / |d_k|. Results: the
+nearest of the tested candidates by test_prim (t identical to brute force's; the prim of equal-t
+ties may differ, as for the BVH); any-hit stops at the first hit. The assumption behind e is the BVH's own
 (kernels/light_buffer.py states it): no proof covers rays grazing a triangle's plane, the tests
 (brute force, every ray) do."""
 

@@ -1,7 +1,8 @@
 """5D ray classification (Arvo & Kirk 1987) for batches of (secondary) rays on a built BVH: the
 batch is grouped into 5D cells (direction cube face x a D x D grid of its (u, v) x an R^3 grid of
 origins over the scene box), each occupied cell gets the conservative candidate list of its beam
-(one beam walk of the BVH's 4-wide tree), and each ray tests only its cell's candidates
+(one beam walk of the BVH's 4-wide tree, sorted by beam entry), and each ray tests its cell's
+candidates, nearest entry first, until the next entry lies beyond its best hit
 (kernels/ray_classification.py: the cells, the beam test and why results are exact).
 
     import warp_accel as wa

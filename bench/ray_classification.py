@@ -108,7 +108,9 @@ def markdown(result):
              f"{result['views']} views per scene (seed {result['seed']}), median of {result['repeats']}; load "
              f"average at start {result['loadavg'][0]:.2f} (2 cores shared: timings are under load). "
              "Method R,D,cap: R^3 origin cells, D x D (u, v) cells per cube face, at most cap candidates per "
-             "cell; its MRay/s includes the classification, whose share is shown.", "",
+             "cell; its MRay/s includes the classification, whose share is shown; tests / ray include the "
+             "fallback rays' BVH tests; MiB: the BVH's on its row, the batch's classification arrays (exact; "
+             "the BVH is shared) on the others; mismatches: t bits or hit decisions differing from the BVH's.", "",
              "| scene | rays | method | MRay/s | × BVH | classify % | tests / ray | cells | rays / cell | "
              "candidates / cell (max) | fallback rays | MiB | mismatches |",
              "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]

@@ -27,7 +27,7 @@ area-weighted intersection costs beat the leaf's), below max_leaf_size; max_dept
 
 Traversal is conservative with respect to rounding in the same way as the kd-tree's fat planes
 (kernels/kdtree.py, whose pad and capped reciprocals it reuses): each clip plane is widened by the
-per-ray spatial pad delta (PAD_REL of the scene's and the origin's magnitude), which bounds the
+per-ray spatial pad delta (kdtree.PAD_REL of the scene's and the origin's magnitude), which bounds the
 rounding of ``(plane - o) * inv_d`` and the float32 triangle test's own vertex perturbation. Unlike
 a kd-tree, the children overlap, so a hit in the near child does not end the search: the far child
 (on the stack with its interval start) is still visited while that start lies before the best t.
@@ -35,9 +35,9 @@ a kd-tree, the children overlap, so a hit in the near child does not end the sea
 
 import warp as wp
 
-from .geometry import INF, Hit, Ray, Triangles, empty_hit, ray_box, ray_queries, ray_valid, test_prim
+from .geometry import INF, Hit, Ray, Triangles, empty_hit, ray_queries, ray_valid, test_prim
 from .bvh import longest_axis
-from .kdtree import PAD_ABS, PAD_REL, bin_of, box_area, plane_recips
+from .kdtree import bin_of, box_area, padded_interval, plane_pad, plane_recips
 
 # The traversal pushes at most one node per tree level: the builder caps the depth at this size.
 STACK_SIZE = wp.constant(64)
@@ -390,10 +390,8 @@ def bih_traverse(h: Bih, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hi
     best = empty_hit()
     if not ray_valid(ray):
         return best
-    m = wp.max(wp.max(wp.abs(ray.o[0]), wp.abs(ray.o[1])), wp.abs(ray.o[2]))
-    delta = PAD_REL * (h.mag + m) + PAD_ABS  # the kd-tree's fat-plane pad (kdtree.ray_delta)
-    dv = wp.vec3(delta, delta, delta)
-    r = ray_box(ray, h.lo - dv, h.hi + dv, tmin, tmax)
+    delta = plane_pad(h.mag, ray)  # the kd-tree's fat-plane pad
+    r = padded_interval(h.lo, h.hi, ray, delta, tmin, tmax)
     tn = r[0]
     tf = r[1]
     if not (tn <= tf):

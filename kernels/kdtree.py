@@ -711,18 +711,29 @@ def test_leaf(h: KdTree, ray: Ray, w0: int, w1: int, tmin: float, best: Hit, any
 
 
 @wp.func
-def ray_delta(h: KdTree, ray: Ray) -> float:
-    """Spatial pad of every split plane (and of the root box) for this ray, see PAD_REL."""
+def plane_pad(mag: float, ray: Ray) -> float:
+    """Spatial pad of every split plane (and of the root box) for this ray, see PAD_REL; mag: the
+    root box's largest coordinate magnitude. Shared with the BIH's clip planes."""
     m = wp.max(wp.max(wp.abs(ray.o[0]), wp.abs(ray.o[1])), wp.abs(ray.o[2]))
-    return PAD_REL * (h.mag + m) + PAD_ABS
+    return PAD_REL * (mag + m) + PAD_ABS
+
+
+@wp.func
+def ray_delta(h: KdTree, ray: Ray) -> float:
+    return plane_pad(h.mag, ray)
+
+
+@wp.func
+def padded_interval(lo: wp.vec3, hi: wp.vec3, ray: Ray, delta: float, tmin: float, tmax: float):
+    """Ray interval in the box widened by delta (the slab test's rounding and the triangle test's
+    perturbation near the box faces)."""
+    dv = wp.vec3(delta, delta, delta)
+    return ray_box(ray, lo - dv, hi + dv, tmin, tmax)
 
 
 @wp.func
 def root_interval(h: KdTree, ray: Ray, delta: float, tmin: float, tmax: float):
-    """Ray interval in the root box widened by delta (the slab test's rounding and the triangle
-    test's perturbation near the box faces)."""
-    dv = wp.vec3(delta, delta, delta)
-    return ray_box(ray, h.lo - dv, h.hi + dv, tmin, tmax)
+    return padded_interval(h.lo, h.hi, ray, delta, tmin, tmax)
 
 
 @wp.func

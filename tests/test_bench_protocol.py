@@ -222,3 +222,17 @@ def test_embree_hits_follow_our_conventions():
             hit = h.prim >= 0
             assert np.all(np.isinf(h.t[~hit]))
             assert np.allclose(h.t[hit], r.t[hit], rtol=1e-4, atol=1e-6)
+
+
+def test_hash_probes_table():
+    """bench/hash_probes.py: both hashes on the same cells, every lookup within its cap, the table
+    carrying both rows."""
+    import hash_probes
+
+    scene = make_scene("sphere", subdivisions=2)
+    rows = hash_probes.probe_rows(scene)
+    assert [r["hash"] for r in rows] == list(hash_probes.HASHES)
+    assert rows[0]["cells"] == rows[1]["cells"] and rows[0]["found"] == rows[1]["found"] > 0
+    assert all(r["capped"] == 0 and r["found_mean"] >= 1.0 for r in rows)
+    md = hash_probes.markdown("python bench/hash_probes.py --scenes sphere", [("sphere", scene.num_triangles, rows)])
+    assert md.count("| sphere |") == 2

@@ -27,9 +27,8 @@ def scene(name):
             _scenes[name] = make_scene(name)
         else:
             path = os.path.join(wa.scenes_dir(), name + ".ply")
-            if not os.path.isdir(wa.scenes_dir()):
-                pytest.skip(f"the shared scenes folder {wa.scenes_dir()} is absent (set WARP_ACCEL_SCENES)")
-            assert os.path.isfile(path), f"shared scene {path} missing"
+            # as tests/test_real_scenes.py: the shared meshes are part of the test set, not optional
+            assert os.path.isfile(path), f"shared scene {path} missing (set WARP_ACCEL_SCENES)"
             _scenes[name] = wa.load_scene(path)
     return _scenes[name]
 

@@ -306,6 +306,9 @@ class Accel:
     handle_type = None
     closest_fn = None
     any_fn = None
+    # the same queries without their own direction rescale, for the trace kernel (which rescaled already)
+    trace_closest_fn = None
+    trace_any_fn = None
     _kernel_cache: dict = {}
 
     def __init__(self, scene: Scene, device=None, triangle_test: str = "watertight", **params):
@@ -493,13 +496,13 @@ class Accel:
     def trace_funcs(self):
         """(closest, any): the in-kernel queries ``trace`` runs for this built structure, its chosen
         variants (traversal, ...) compiled in; they get directions the trace kernel has rescaled."""
-        return type(self).closest_fn, type(self).any_fn
+        return self.trace_closest_fn or self.closest_fn, self.trace_any_fn or self.any_fn
 
     def query_funcs(self):
         """(closest_hit, any_hit): this built structure's specialized @wp.funcs for a user kernel, any
         direction length: ``closest_hit(accel.handle, o, d, tmin, tmax) -> Hit``. The class-level
         ``closest_fn`` / ``any_fn`` are the kind's defaults; these follow the build's parameters."""
-        return self.trace_funcs()
+        return self.closest_fn, self.any_fn
 
     def _trace_kernel(self):
         closest, anyf = self.trace_funcs()

@@ -49,6 +49,8 @@ class BihAccel(Accel):
     # the trace kernel has scaled the direction already; the query's own rescale is then one compare
     closest_fn = K.bih_closest_hit
     any_fn = K.bih_any_hit
+    trace_closest_fn = K.bih_closest_prescaled
+    trace_any_fn = K.bih_any_prescaled
 
     @classmethod
     def schema(cls):

@@ -203,6 +203,9 @@ class BvhAccel(Accel):
         return (TRAVERSALS[self._traversal("traversal", AUTO_CLOSEST)][0],
                 TRAVERSALS[self._traversal("any_traversal", AUTO_ANY)][1])
 
+    def query_funcs(self):
+        return self.trace_funcs()
+
     def _node_volumes(self, nodes, num_nodes, order, verts):
         """h.bv for the bounding_volume: each binary node's sphere, diagonal slabs or oriented box over its
         slot range."""

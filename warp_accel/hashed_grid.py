@@ -41,6 +41,8 @@ class HashedGridAccel(Accel):
     handle_type = K.HashedGrid
     closest_fn = K.hashed_grid_closest_hit
     any_fn = K.hashed_grid_any_hit
+    trace_closest_fn = K.hashed_grid_closest_prescaled
+    trace_any_fn = K.hashed_grid_any_prescaled
 
     @classmethod
     def schema(cls):

@@ -25,6 +25,8 @@ class HierarchicalGridAccel(Accel):
     handle_type = K.HierarchicalGrid
     closest_fn = K.hierarchical_grid_closest_hit
     any_fn = K.hierarchical_grid_any_hit
+    trace_closest_fn = K.hierarchical_grid_closest_prescaled
+    trace_any_fn = K.hierarchical_grid_any_prescaled
 
     @classmethod
     def schema(cls):

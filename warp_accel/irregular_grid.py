@@ -55,6 +55,8 @@ class IrregularGridAccel(Accel):
     handle_type = K.IrregularGrid
     closest_fn = K.irregular_grid_closest_hit
     any_fn = K.irregular_grid_any_hit
+    trace_closest_fn = K.irregular_grid_closest_prescaled
+    trace_any_fn = K.irregular_grid_any_prescaled
 
     @classmethod
     def schema(cls):

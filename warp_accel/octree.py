@@ -43,6 +43,8 @@ class OctreeAccel(Accel):
     handle_type = K.Octree
     closest_fn = K.octree_closest_hit
     any_fn = K.octree_any_hit
+    trace_closest_fn = K.octree_closest_prescaled
+    trace_any_fn = K.octree_any_prescaled
 
     @classmethod
     def schema(cls):

@@ -22,6 +22,8 @@ class TwoLevelGridAccel(Accel):
     handle_type = K.TwoLevelGridHandle
     closest_fn = K.two_level_grid_closest_hit
     any_fn = K.two_level_grid_any_hit
+    trace_closest_fn = K.two_level_grid_closest_prescaled
+    trace_any_fn = K.two_level_grid_any_prescaled
 
     @classmethod
     def schema(cls):

@@ -501,62 +501,6 @@ def instance_queries(handle_type, closest_fn, any_fn):
     return _variants[key]
 
 
-def make_instances_trace_kernel(handle_type, closest, anyq, block: int):
-    """The batch kernel of Instances.trace: as accel.make_trace_kernel (interleaved blocks of
-    ``block`` rays, the caller's INTERLEAVE_BLOCK), plus the instance index."""
-    from .geometry import ray_interval, record_bad_ray
-
-    BLOCK = int(block)
-
-    @wp.kernel(module="unique", module_options={"fuse_fp": False, "enable_backward": False})
-    def instances_trace_kernel(
-        handle: handle_type,
-        origins: wp.array(dtype=wp.vec3),
-        directions: wp.array(dtype=wp.vec3),
-        tmins: wp.array(dtype=float),
-        tmaxs: wp.array(dtype=float),
-        tmin_s: float,
-        tmax_s: float,
-        any_hit: int,
-        first: int,
-        stride: int,
-        out_t: wp.array(dtype=float),
-        out_prim: wp.array(dtype=int),
-        out_inst: wp.array(dtype=int),
-        out_u: wp.array(dtype=float),
-        out_v: wp.array(dtype=float),
-        out_cost: wp.array(dtype=int),
-        out_tests: wp.array(dtype=int),
-        validate: int,
-        bad: wp.array(dtype=int),
-    ):
-        tid = wp.tid()
-        i = ((tid // BLOCK) * stride + first) * BLOCK + tid % BLOCK
-        if i >= origins.shape[0]:
-            return
-        t = ray_interval(tmins, tmaxs, tmin_s, tmax_s, i)
-        if validate != 0:
-            record_bad_ray(origins[i], directions[i], t[0], t[1], i, bad)
-        s = direction_scale(directions[i])
-        d = directions[i] * s
-        h = InstanceHit()
-        if any_hit != 0:
-            h = anyq(handle, origins[i], d, t[0] / s, t[1] / s)
-        else:
-            h = closest(handle, origins[i], d, t[0] / s, t[1] / s)
-        out_t[i] = h.t * s
-        out_prim[i] = h.prim
-        out_inst[i] = h.instance
-        if h.capped != 0:
-            wp.atomic_add(bad, 3, 1)
-        out_u[i] = h.u
-        out_v[i] = h.v
-        out_cost[i] = h.cost + h.tests
-        out_tests[i] = h.tests
-
-    return instances_trace_kernel
-
-
 # the public names exist from import on: the overload for brute-force bottoms
 def _init_public():
     from .brute_force import BruteForce, brute_force_any_hit, brute_force_closest_hit
@@ -566,5 +510,4 @@ def _init_public():
 
 _init_public()
 
-__all__ = ["InstanceHit", "TopLevel", "TopNode", "instance_queries", "instances_any_hit", "instances_closest_hit",
-           "make_instances_trace_kernel"]
+__all__ = ["InstanceHit", "TopLevel", "TopNode", "instance_queries", "instances_any_hit", "instances_closest_hit"]

@@ -79,10 +79,14 @@ class Hits:
 INTERLEAVE_BLOCK = wp.constant(64)
 
 
-def make_trace_kernel(handle_type, closest_fn, any_fn):
-    """One batch kernel per structure: ray i of the (sub)range calls the structure's query."""
+def make_trace_kernel(handle_type, closest_fn, any_fn, with_instance=False):
+    """One batch kernel per structure: ray i of the (sub)range calls the structure's query. With
+    ``with_instance`` the query returns an InstanceHit and its instance index goes to ``out_inst``
+    (otherwise that array is never touched: pass any int array)."""
     from .kernels.geometry import Hit, direction_scale  # noqa: F401  (kernel closure needs the type importable)
     from .kernels.geometry import ray_interval, record_bad_ray
+
+    WITH_INSTANCE = bool(with_instance)
 
     # fuse_fp off: FMA contraction would round the two edge functions of a shared edge differently,
     # which breaks the watertight test (no speed difference measured on CPU).
@@ -102,6 +106,7 @@ def make_trace_kernel(handle_type, closest_fn, any_fn):
         stride: int,
         out_t: wp.array(dtype=float),
         out_prim: wp.array(dtype=int),
+        out_inst: wp.array(dtype=int),
         out_u: wp.array(dtype=float),
         out_v: wp.array(dtype=float),
         out_cost: wp.array(dtype=int),
@@ -129,6 +134,8 @@ def make_trace_kernel(handle_type, closest_fn, any_fn):
             h = closest_fn(handle, origins[i], d, t[0] / s, t[1] / s)
         out_t[i] = h.t * s
         out_prim[i] = h.prim
+        if wp.static(WITH_INSTANCE):
+            out_inst[i] = h.instance
         out_u[i] = h.u
         out_v[i] = h.v
         out_cost[i] = h.cost + h.tests
@@ -137,6 +144,33 @@ def make_trace_kernel(handle_type, closest_fn, any_fn):
             wp.atomic_add(bad, 3, 1)
 
     return trace_kernel
+
+
+def launch_trace(kernel, handle, dev, o, d, t0, t1, any_hit, out, threads, flags):
+    """Runs a make_trace_kernel kernel on rays already on ``dev`` into ``out`` (dict of t, prim, u,
+    v, cost and optionally tests and instance arrays; a missing tests array is allocated), split over
+    the host threads. No validation or copies (what the benchmark times). Returns the bad-ray record
+    (``flags``, or a fresh one), for note_capped."""
+    n = o.shape[0]
+    if "tests" not in out:
+        out["tests"] = wp.empty(n, dtype=int, device=dev)
+    validate = 0 if flags is None else 1
+    if flags is None:
+        flags = new_bad_ray_record(dev)
+    a0, s0 = interval_args(t0, dev)
+    a1, s1 = interval_args(t1, dev)
+    flag = 1 if any_hit else 0
+    inst = out.get("instance", out["prim"])  # never written without with_instance
+    block = int(INTERLEAVE_BLOCK)
+
+    def launch(first, stride, count):
+        wp.launch(kernel, count * block,
+                  [handle, o, d, a0, a1, s0, s1, flag, first, stride, out["t"], out["prim"], inst, out["u"],
+                   out["v"], out["cost"], out["tests"], validate, flags], device=dev)
+
+    parallel.run_interleaved(launch, (n + block - 1) // block, threads if dev.is_cpu else 1)
+    wp.synchronize_device(dev)
+    return flags
 
 
 BASIC_FIELDS = ("t", "prim", "u", "v", "cost", "tests")
@@ -571,33 +605,7 @@ class Accel:
         """Traces rays already on the device into ``out`` (dict of t, prim, u, v, cost and optionally
         tests arrays; a missing tests array is allocated); ``t0``/``t1``: per-ray float arrays or
         scalars. No validation or copies: this is what the benchmark times."""
-        kernel = self._trace_kernel()
-        handle = self.handle
-        dev = self.device
-        flag = 1 if any_hit else 0
-
-        n = o.shape[0]
-        if "tests" not in out:
-            out["tests"] = wp.empty(n, dtype=int, device=dev)
-        validate = 0 if flags is None else 1
-        if flags is None:
-            flags = new_bad_ray_record(dev)
-        a0, s0 = interval_args(t0, dev)
-        a1, s1 = interval_args(t1, dev)
-        block = int(INTERLEAVE_BLOCK)
-        n_blocks = (n + block - 1) // block
-
-        def launch(first, stride, count):
-            wp.launch(
-                kernel,
-                count * block,
-                [handle, o, d, a0, a1, s0, s1, flag, first, stride, out["t"], out["prim"], out["u"], out["v"],
-                 out["cost"], out["tests"], validate, flags],
-                device=dev,
-            )
-
-        parallel.run_interleaved(launch, n_blocks, threads if dev.is_cpu else 1)
-        wp.synchronize_device(dev)
+        flags = launch_trace(self._trace_kernel(), self.handle, self.device, o, d, t0, t1, any_hit, out, threads, flags)
         return note_capped(self, flags)
 
     def __repr__(self):

@@ -33,8 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from . import parallel
-from .accel import (INTERLEAVE_BLOCK, Accel, Hits, _Rays, interval_args, new_bad_ray_record, note_capped,
+from .accel import (Accel, Hits, _Rays, launch_trace, make_trace_kernel, new_bad_ray_record, note_capped,
                     raise_for_bad_rays)
 from .kernels import instances as K
 from .scene import Scene
@@ -435,12 +434,11 @@ class Instances:
 
     # ---------------------------------------------------------------- tracing
     def _trace_kernel(self):
-        key = (self.handle_type, self.closest_fn, self.any_fn)
+        key = ("instances", self.handle_type, self.closest_fn, self.any_fn)
         cache = Accel._kernel_cache
-        if ("instances", key) not in cache:
-            cache[("instances", key)] = K.make_instances_trace_kernel(self.handle_type, self.closest_fn, self.any_fn,
-                                                                      int(INTERLEAVE_BLOCK))
-        return cache[("instances", key)]
+        if key not in cache:
+            cache[key] = make_trace_kernel(self.handle_type, self.closest_fn, self.any_fn, with_instance=True)
+        return cache[key]
 
     def trace(self, origins, directions, tmin=0.0, tmax=np.inf, any_hit=False, threads=None,
               validate=True) -> InstanceHits:
@@ -463,27 +461,10 @@ class Instances:
     def trace_device(self, o, d, t0, t1, any_hit, out, threads=None, flags=None):
         """Rays already on the device into ``out`` (dict of t, prim, instance, u, v, cost[, tests]
         arrays): no validation or copies (what the benchmark times)."""
-        kernel = self._trace_kernel()
-        handle, dev = self.handle, self.device
-        n = o.shape[0]
-        for k in ("instance", "tests"):
-            if k not in out:
-                out[k] = wp.empty(n, dtype=int, device=dev)
-        validate = 0 if flags is None else 1
-        if flags is None:
-            flags = new_bad_ray_record(dev)
-        a0, s0 = interval_args(t0, dev)
-        a1, s1 = interval_args(t1, dev)
-        block = int(INTERLEAVE_BLOCK)
-        flag = 1 if any_hit else 0
-
-        def launch(first, stride, count):
-            wp.launch(kernel, count * block,
-                      [handle, o, d, a0, a1, s0, s1, flag, first, stride, out["t"], out["prim"], out["instance"], out["u"],
-                       out["v"], out["cost"], out["tests"], validate, flags], device=dev)
-
-        parallel.run_interleaved(launch, (n + block - 1) // block, threads if dev.is_cpu else 1)
-        wp.synchronize_device(dev)
+        if "instance" not in out:
+            out["instance"] = wp.empty(o.shape[0], dtype=int, device=self.device)
+        flags = launch_trace(self._trace_kernel(), self.handle, self.device, o, d, t0, t1, any_hit, out, threads,
+                             flags)
         return note_capped(self, flags)
 
     def __repr__(self):

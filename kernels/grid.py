@@ -13,6 +13,11 @@ wp.set_module_options({"enable_backward": False})
 from .geometry import (BOX_SLACK_REL, INF, Hit, Ray, Triangles, box_abs_max, empty_hit, grid_box, grid_plane,
                        intersect_triangle, ray_box, ray_valid, triangle_box_overlap)
 
+# the direct-mapped mailbox of the triangles a walk tested (uniform grid, octree): slot = prim & (size - 1)
+MAILBOX_SIZE = 8  # a power of two
+mailbox_vec = wp.types.vector(length=MAILBOX_SIZE, dtype=wp.int32)
+MAILBOX_MASK = wp.constant(MAILBOX_SIZE - 1)
+
 # ---------------------------------------------------------------- scene box, padding, resolution
 # Padding of the scene box, per side and axis, the largest of: a fraction of the axis (no geometry on
 # the outer faces), a fraction of the largest extent (a flat axis gets a thickness of its own), 64+
@@ -641,7 +646,7 @@ def walk_result(best_t: float, best_u: float, best_v: float, best_p: int, cost: 
     return best
 
 
-@wp.func
+@wp.func(inline=True)
 def refs_hit(tris: Triangles, refs: wp.array(dtype=wp.int32), j: int, e: int, ray: Ray, tmin: float, best_t: float,
              best_u: float, best_v: float, best_p: int, any_hit: int):
     """Tests the triangles refs[j:e] (a cell's references) against the ray in [tmin, best_t):

@@ -218,8 +218,8 @@ def hashed_grid_query(g: HashedGrid, ray: Ray, tmin: float, tmax: float, any_hit
         b, e, probes, cap = hashed_lookup(g, w.cur, w.c)
         capped = capped | cap
         if e > b:
-            best_t, best_u, best_v, best_p, nt, done = refs_hit(g.tris, g.refs, b, e, ray, tmin, best_t, best_u,
-                                                                best_v, best_p, any_hit)
+            best_t, best_u, best_v, best_p, nt, done = refs_hit(g.tris, g.refs, b, e, ray, tmin, best_t,
+                                                                best_u, best_v, best_p, any_hit)
             tests += nt
             if done:
                 break

@@ -15,11 +15,11 @@ import warp as wp
 # build and traversal only: no adjoints (halves the compile time of this module)
 wp.set_module_options({"enable_backward": False})
 
-from .geometry import (INF, Hit, Ray, Triangles, empty_hit, grid_box, grid_plane, intersect_triangle, ray_box,
+from .geometry import (INF, Hit, Ray, Triangles, empty_hit, grid_box, grid_plane, ray_box,
                        ray_queries, ray_valid, triangle_box_overlap)
 from .grid import (FatAxis, all_triangles, cleary_resolution, fat_block_next, fat_drop_rears, fat_enter, fat_front_time,
                    fat_hold, fat_next_event, fat_radius, fat_rear_time, fat_unpend, fat_walk_start, sweep_too_wide,
-                   tri_bounds, tri_cells, walk_result)
+                   refs_hit, tri_bounds, tri_cells, walk_result)
 
 
 @wp.struct
@@ -1087,18 +1087,9 @@ def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float
             if cell != lastc:
                 lastc = cell
                 clo, chi, first, end = load_cell(grid, cell)
-                for i in range(first, end):
-                    prim = refs[i]
-                    q = intersect_triangle(tris, ray, prim, tmin, best_t)
-                    tests += 1
-                    if q[0] < best_t:
-                        best_t = q[0]
-                        best_u = q[1]
-                        best_v = q[2]
-                        best_p = prim
-                        if any_hit != 0:
-                            done = True
-                            break
+                best_t, best_u, best_v, best_p, nt, done = refs_hit(tris, refs, first, end, ray, tmin, best_t,
+                                                                    best_u, best_v, best_p, any_hit)
+                tests += nt
                 if done:
                     break
             if w.multi:

@@ -46,9 +46,8 @@ wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
 from .geometry import INF, Hit, Ray, Triangles, empty_hit, grid_plane, ray_queries, ray_valid, test_prim
 from .geometry import triangle_box_overlap
-from .grid import all_triangles, fat_radius
+from .grid import MAILBOX_MASK, all_triangles, fat_radius, mailbox_vec
 from .kdtree import plane_recips
-from .uniform_grid import MAILBOX_MASK, mailbox_vec
 
 # deepest level the layout allows: coordinates 2^MAX_DEPTH stay exact in float32 and the sizes table
 # has MAX_DEPTH + 2 entries

@@ -9,10 +9,10 @@ leaf_offsets (L + 1 ints, CSR) give each leaf's range in refs (primitive ids, as
 
 import warp as wp
 
-from .geometry import (Hit, Ray, Triangles, empty_hit, grid_box, grid_plane, intersect_triangle, ray_box, ray_queries,
+from .geometry import (Hit, Ray, Triangles, empty_hit, grid_box, grid_plane, ray_box, ray_queries,
                        ray_valid, triangle_box_overlap)
 from .grid import (all_triangles, cleary_resolution, fat_radius, fat_walk_next, fat_walk_start, sweep_too_wide,
-                   tri_cells, walk_result)
+                   refs_hit, tri_cells, walk_result)
 
 LEAF_MAX_RES = wp.constant(255)
 SINGLE_LEAF = wp.constant(1 | (1 << 8) | (1 << 16))  # packed 1x1x1
@@ -242,21 +242,10 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
         if tc[1] != 0:
             if tc[1] == SINGLE_LEAF:
                 # a 1x1x1 top cell (common where few refs): its one leaf, no inner walk
-                j = offs[tc[0]]
-                e = offs[tc[0] + 1]
-                while j < e:
-                    prim = refs[j]
-                    j += 1
-                    r = intersect_triangle(tris, ray, prim, tmin, best_t)
-                    tests += 1
-                    if r[0] < best_t:
-                        best_t = r[0]
-                        best_u = r[1]
-                        best_v = r[2]
-                        best_p = prim
-                        if any_hit != 0:
-                            done = True
-                            break
+                best_t, best_u, best_v, best_p, nt, done = refs_hit(tris, refs, offs[tc[0]], offs[tc[0] + 1],
+                                                                    ray, tmin, best_t, best_u, best_v, best_p,
+                                                                    any_hit)
+                tests += nt
             else:
                 lr = unpack_res(tc[1])
                 tlo, thi = cell_box(org, cs, w.cur)
@@ -267,21 +256,10 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
                 while lgo:
                     cost += 1
                     leaf = tc[0] + lw.c
-                    j = offs[leaf]
-                    e = offs[leaf + 1]
-                    while j < e:
-                        prim = refs[j]
-                        j += 1
-                        r = intersect_triangle(tris, ray, prim, tmin, best_t)
-                        tests += 1
-                        if r[0] < best_t:
-                            best_t = r[0]
-                            best_u = r[1]
-                            best_v = r[2]
-                            best_p = prim
-                            if any_hit != 0:
-                                done = True
-                                break
+                    best_t, best_u, best_v, best_p, nt, done = refs_hit(tris, refs, offs[leaf], offs[leaf + 1],
+                                                                        ray, tmin, best_t, best_u, best_v,
+                                                                        best_p, any_hit)
+                    tests += nt
                     if done:
                         break
                     lw, lgo = fat_walk_next(lw, best_t)

@@ -16,12 +16,8 @@ import warp as wp
 
 from .geometry import INF, Hit, Ray, Triangles, intersect_triangle, ray_queries
 from .distance_field import jump_time, walk_next_or_jump
-from .grid import fat_walk_next, grid_walk_open, walk_result
+from .grid import MAILBOX_MASK, fat_walk_next, grid_walk_open, mailbox_vec, walk_result
 
-# direct-mapped mailbox: slot = prim & (MAILBOX_SIZE - 1); a power of two
-MAILBOX_SIZE = 8
-mailbox_vec = wp.types.vector(length=MAILBOX_SIZE, dtype=wp.int32)
-MAILBOX_MASK = wp.constant(MAILBOX_SIZE - 1)
 
 
 @wp.struct
@@ -88,6 +84,8 @@ def make_uniform_grid_query(distance_field: bool):
             j = r[0]
             e = r[1]
             hit_any = bool(False)
+            # grid.refs_hit's loop with the mailbox inline: through a function the mailbox is copied in
+            # and out at every cell, which cost this walk ~20 % (bathroom, bunny primary rays)
             while j < e:
                 prim = refs[j]
                 j += 1

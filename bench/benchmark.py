@@ -269,8 +269,8 @@ def git_dirty():
 
 
 def view_bench_parser(doc, scenes):
-    """The command line every per-view bench script shares (bench/packets.py, bench/bv_kinds.py); the
-    script adds its own options."""
+    """The command line every per-view bench script shares (bench/packets.py, bench/bv_kinds.py,
+    bench/ray_classification.py); the script adds its own options."""
     ap = argparse.ArgumentParser(description=doc.split("\n")[0])
     ap.add_argument("--scenes", nargs="+", default=scenes)
     ap.add_argument("--views", type=int, default=2)
@@ -283,10 +283,15 @@ def view_bench_parser(doc, scenes):
     return ap
 
 
-def run_view_bench(script, argv, args, device, bench_scene, markdown):
-    """A per-view bench script's run: the record (command, Warp version, commit and whether the tree
-    was dirty, date, ray settings, device, load average), ``bench_scene(spec, args, device)`` per
-    --scenes entry, its ``markdown(record)`` printed and, with --out, the JSON and the .md beside it."""
+def run_view_bench(script, argv, args, bench_scene, markdown, kernels=None):
+    """A per-view bench script's run on --device, with its ``kernels`` module (if any) compiled there
+    first so that no timing includes the compile: the record (command, Warp version, commit and
+    whether the tree was dirty, date, ray settings, device, load average), ``bench_scene(spec, args,
+    device)`` per --scenes entry, its ``markdown(record)`` printed and, with --out, the JSON and the
+    .md beside it."""
+    device = wp.get_device(args.device)
+    if kernels is not None:
+        wp.load_module(kernels, device=device)
     result = {"command": f"python bench/{script} " + " ".join(argv if argv is not None else sys.argv[1:]),
               "warp": wp.config.version, "commit": git_commit(), "commit_dirty": git_dirty(),
               "date": time.strftime("%Y-%m-%d %H:%M"),
@@ -303,6 +308,31 @@ def run_view_bench(script, argv, args, device, bench_scene, markdown):
         with open(os.path.splitext(args.out)[0] + ".md", "w") as f:
             f.write(md)
     return result
+
+
+def view_bench_markdown(result, traced, tables, timing_note="", remarks=""):
+    """A per-view bench script's markdown: the run_view_bench record's command as a code block, a
+    paragraph on the record (device, Warp, commit and whether the tree was dirty, date, what was
+    ``traced`` on one host thread, views, seed, repeats, the load average with ``timing_note`` ending
+    its parentheses, then the script's own ``remarks``), then the script's ``tables`` (lines)."""
+    r = result
+    paragraph = (f"Device `{r['device']}`, Warp {r['warp']}, commit {r['commit']}"
+                 f"{' (uncommitted changes)' if r.get('commit_dirty') else ''}, {r['date']}. "
+                 f"One host thread, {traced}, {r['views']} views per scene (seed {r['seed']}), median of "
+                 f"{r['repeats']}; load average at start {r['loadavg'][0]:.2f} (2 cores shared: timings are "
+                 f"under load{timing_note}).")
+    lines = ["```", r["command"], "```", "", paragraph + (" " + remarks if remarks else ""), ""] + list(tables)
+    return "\n".join(lines) + "\n"
+
+
+def views_by_ray_set(result, ray_sets=("primary", "shadow")):
+    """(scene record, ray set, that set's entries of the scene's views, their total rays) for every
+    scene of a run_view_bench record and every ray set that at least one of its views measured."""
+    for sc in result["scenes"]:
+        for s in ray_sets:
+            views = [v[s] for v in sc["views"] if s in v]
+            if views:
+                yield sc, s, views, sum(v["rays"] for v in views)
 
 
 def geomean(xs):

@@ -107,30 +107,18 @@ def bench_scene(spec, args, dev):
 
 
 def markdown(result):
-    lines = ["```", result["command"], "```", "",
-             f"Device `{result['device']}`, Warp {result['warp']}, commit {result['commit']}"
-             f"{' (uncommitted changes)' if result.get('commit_dirty') else ''}, {result['date']}. "
-             f"One host thread, binary ordered-stack traversal on one tree per scene (the boxes' binned SAH), "
-             f"{result['width']}x{result['height']} pixels, {result['views']} views per scene (seed {result['seed']}), "
-             f"median of {result['repeats']}; load average at start {result['loadavg'][0]:.2f} (2 cores shared: "
-             f"timings are under load, ratios are from one interleaved run).", "",
-             "| scene | rays | volume | MRay/s | × aabb | volume tests / ray | triangle tests / ray | mismatches |",
+    lines = ["| scene | rays | volume | MRay/s | × aabb | volume tests / ray | triangle tests / ray | mismatches |",
              "|---|---|---|---:|---:|---:|---:|---:|"]
-    for sc in result["scenes"]:
-        for s in ("primary", "shadow"):
-            views = [v[s] for v in sc["views"] if s in v]
-            if not views:
-                continue
-            n = sum(v["rays"] for v in views)
-            w = np.array([v["rays"] for v in views], np.float64)
-            for bv in VOLUMES:
-                secs = sum(v[bv]["seconds"] for v in views)
-                ratio = "1" if bv == "aabb" else f"{PK.geomean([v[bv]['speed_vs_aabb'] for v in views]):.2f}"
-                bvt = np.average([v[bv]["bv_tests_per_ray"] for v in views], weights=w)
-                tri = np.average([v[bv]["tri_tests_per_ray"] for v in views], weights=w)
-                mm = sum(v[bv]["hit_mismatches"] + v[bv]["t_mismatches"] for v in views)
-                lines.append(f"| {sc['scene']} | {s} {n:,} | {bv} | {n / secs / 1e6:.3f} | {ratio} | {bvt:.2f} | "
-                             f"{tri:.2f} | {mm} |")
+    for sc, s, views, n in B.views_by_ray_set(result):
+        w = np.array([v["rays"] for v in views], np.float64)
+        for bv in VOLUMES:
+            secs = sum(v[bv]["seconds"] for v in views)
+            ratio = "1" if bv == "aabb" else f"{PK.geomean([v[bv]['speed_vs_aabb'] for v in views]):.2f}"
+            bvt = np.average([v[bv]["bv_tests_per_ray"] for v in views], weights=w)
+            tri = np.average([v[bv]["tri_tests_per_ray"] for v in views], weights=w)
+            mm = sum(v[bv]["hit_mismatches"] + v[bv]["t_mismatches"] for v in views)
+            lines.append(f"| {sc['scene']} | {s} {n:,} | {bv} | {n / secs / 1e6:.3f} | {ratio} | {bvt:.2f} | "
+                         f"{tri:.2f} | {mm} |")
     lines += ["", "| scene | triangles | volume | same tree | bytes / node | tree MiB | total MiB | build s | "
               "volume pass s |", "|---|---:|---|---|---:|---:|---:|---:|---:|"]
     for sc in result["scenes"]:
@@ -139,13 +127,14 @@ def markdown(result):
             lines.append(f"| {sc['scene']} | {sc['triangles']:,} | {bv} | {'yes' if sc['same_tree'][bv] else 'NO'} | "
                          f"{b['bytes_per_node']} | {b['tree_bytes'] / 2**20:.2f} | {b['memory_bytes'] / 2**20:.2f} | "
                          f"{b['build_seconds']:.3f} | {b['volume_pass_seconds']:.3f} |")
-    return "\n".join(lines) + "\n"
+    traced = (f"binary ordered-stack traversal on one tree per scene (the boxes' binned SAH), "
+              f"{result['width']}x{result['height']} pixels")
+    return B.view_bench_markdown(result, traced, lines, timing_note=", ratios are from one interleaved run")
 
 
 def main(argv=None):
     args = B.view_bench_parser(__doc__, DEFAULT_SCENES).parse_args(argv)
-    dev = wp.get_device(args.device)
-    B.run_view_bench("bv_kinds.py", argv, args, dev, bench_scene, markdown)
+    B.run_view_bench("bv_kinds.py", argv, args, bench_scene, markdown)
 
 
 if __name__ == "__main__":

@@ -195,34 +195,23 @@ def geomean(xs):
 
 
 def markdown(result):
-    lines = ["```", result["command"], "```", "",
-             f"Device `{result['device']}`, Warp {result['warp']}, commit {result['commit']}"
-             f"{' (uncommitted changes)' if result.get('commit_dirty') else ''}, {result['date']}. "
-             f"One host thread, {result['width']}x{result['height']} pixels, {result['views']} views per scene "
-             f"(seed {result['seed']}), median of {result['repeats']}; load average at start "
-             f"{result['loadavg'][0]:.2f} (2 cores shared: timings are under load, ratios are from one run).", "",
-             "| scene | rays | method | MRay/s | × per-ray | visits or fetches / ray | boxes / ray | tests / ray | "
+    lines = ["| scene | rays | method | MRay/s | × per-ray | visits or fetches / ray | boxes / ray | tests / ray | "
              "mismatches |", "|---|---|---|---:|---:|---:|---:|---:|---:|"]
-    for sc in result["scenes"]:
-        for s in ("primary", "shadow"):
-            views = [v[s] for v in sc["views"] if s in v]
-            if not views:
+    for sc, s, views, n in B.views_by_ray_set(result):
+        for m in ["per-ray"] + [f"packet {a}x{b}" for a, b in PACKETS] + ["light buffer"]:
+            if m not in views[0]:
                 continue
-            n = sum(v["rays"] for v in views)
-            for m in ["per-ray"] + [f"packet {a}x{b}" for a, b in PACKETS] + ["light buffer"]:
-                if m not in views[0]:
-                    continue
-                secs = sum(v[m]["seconds"] for v in views)
-                ratio = "1" if m == "per-ray" else f"{geomean([v[m]['speedup_vs_per_ray'] for v in views]):.2f}"
-                vis = np.mean([v[m].get("visits_per_ray", v[m].get("fetches_per_ray", np.nan)) for v in views])
-                box = np.mean([v[m].get("boxes_per_ray", np.nan) for v in views])
-                tests = np.mean([v[m]["tests_per_ray"] for v in views])
-                mm = sum(v[m].get("hit_decision_mismatches", 0) + v[m].get("t_mismatches", 0) for v in views)
-                extra = ""
-                if m == "light buffer":
-                    extra = f" (cells answer {100 * np.mean([v[m]['finished_in_lists'] for v in views]):.0f} %)"
-                lines.append(f"| {sc['scene']} | {s} {n:,} | {m}{extra} | {n / secs / 1e6:.3f} | {ratio} | "
-                             f"{vis:.2f} | {'' if np.isnan(box) else f'{box:.2f}'} | {tests:.2f} | {mm} |")
+            secs = sum(v[m]["seconds"] for v in views)
+            ratio = "1" if m == "per-ray" else f"{geomean([v[m]['speedup_vs_per_ray'] for v in views]):.2f}"
+            vis = np.mean([v[m].get("visits_per_ray", v[m].get("fetches_per_ray", np.nan)) for v in views])
+            box = np.mean([v[m].get("boxes_per_ray", np.nan) for v in views])
+            tests = np.mean([v[m]["tests_per_ray"] for v in views])
+            mm = sum(v[m].get("hit_decision_mismatches", 0) + v[m].get("t_mismatches", 0) for v in views)
+            extra = ""
+            if m == "light buffer":
+                extra = f" (cells answer {100 * np.mean([v[m]['finished_in_lists'] for v in views]):.0f} %)"
+            lines.append(f"| {sc['scene']} | {s} {n:,} | {m}{extra} | {n / secs / 1e6:.3f} | {ratio} | "
+                         f"{vis:.2f} | {'' if np.isnan(box) else f'{box:.2f}'} | {tests:.2f} | {mm} |")
     lines += ["", "| scene | light buffer R | refs / triangle | near list | mean list | MiB (BVH MiB) | build s (BVH s) |",
               "|---|---:|---:|---:|---:|---:|---:|"]
     for sc in result["scenes"]:
@@ -232,16 +221,14 @@ def markdown(result):
                          f"{lbs['near_list']} | {lbs['mean_list']:.1f} | {lbs['memory_bytes'] / 2**20:.1f} "
                          f"({sc['bvh_memory_bytes'] / 2**20:.1f}) | {lbs['build_seconds']:.2f} "
                          f"({sc['bvh_build_seconds']:.2f}) |")
-    return "\n".join(lines) + "\n"
+    return B.view_bench_markdown(result, f"{result['width']}x{result['height']} pixels", lines,
+                                 timing_note=", ratios are from one run")
 
 
 def main(argv=None):
     ap = B.view_bench_parser(__doc__, DEFAULT_SCENES)
     ap.add_argument("--bf-subset", type=int, default=200, help="rays per view and set checked against brute force")
-    args = ap.parse_args(argv)
-    dev = wp.get_device(args.device)
-    wp.load_module(P._kernels(), device=dev)
-    B.run_view_bench("packets.py", argv, args, dev, bench_scene, markdown)
+    B.run_view_bench("packets.py", argv, ap.parse_args(argv), bench_scene, markdown, kernels=P._kernels())
 
 
 if __name__ == "__main__":

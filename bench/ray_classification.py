@@ -101,17 +101,7 @@ def bench_scene(spec, args, dev):
 
 
 def markdown(result):
-    lines = ["```", result["command"], "```", "",
-             f"Device `{result['device']}`, Warp {result['warp']}, commit {result['commit']}"
-             f"{' (uncommitted changes)' if result.get('commit_dirty') else ''}, {result['date']}. "
-             f"One host thread, diffuse bounces of {result['width']}x{result['height']} camera hits, "
-             f"{result['views']} views per scene (seed {result['seed']}), median of {result['repeats']}; load "
-             f"average at start {result['loadavg'][0]:.2f} (2 cores shared: timings are under load). "
-             "Method R,D,cap: R^3 origin cells, D x D (u, v) cells per cube face, at most cap candidates per "
-             "cell; its MRay/s includes the classification, whose share is shown; tests / ray include the "
-             "fallback rays' BVH tests; MiB: the BVH's on its row, the batch's classification arrays (exact; "
-             "the BVH is shared) on the others; mismatches: t bits or hit decisions differing from the BVH's.", "",
-             "| scene | rays | method | MRay/s | × BVH | classify % | tests / ray | cells | rays / cell | "
+    lines = ["| scene | rays | method | MRay/s | × BVH | classify % | tests / ray | cells | rays / cell | "
              "candidates / cell (max) | fallback rays | MiB | mismatches |",
              "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for sc in result["scenes"]:
@@ -139,7 +129,12 @@ def markdown(result):
                          f"{geomean([x['speedup_vs_bvh'] for x in vs]):.2f} | {100 * cls:.0f} | {tests:.1f} | "
                          f"{cells:,} | {n / cells:.1f} | {cand:.0f} ({cmax}) | {100 * fb:.1f} % | "
                          f"{mem / 2**20:.1f} | {mm} |")
-    return "\n".join(lines) + "\n"
+    return B.view_bench_markdown(
+        result, f"diffuse bounces of {result['width']}x{result['height']} camera hits", lines,
+        remarks="Method R,D,cap: R^3 origin cells, D x D (u, v) cells per cube face, at most cap candidates per "
+                "cell; its MRay/s includes the classification, whose share is shown; tests / ray include the "
+                "fallback rays' BVH tests; MiB: the BVH's on its row, the batch's classification arrays (exact; "
+                "the BVH is shared) on the others; mismatches: t bits or hit decisions differing from the BVH's.")
 
 
 def main(argv=None):
@@ -148,10 +143,8 @@ def main(argv=None):
                     help="R,D,max_candidates per classification run")
     args = ap.parse_args(argv)
     for s in args.settings:
-        parse_setting(s)
-    dev = wp.get_device(args.device)
-    wp.load_module(RC._kernels(), device=dev)
-    return B.run_view_bench("ray_classification.py", argv, args, dev, bench_scene, markdown)
+        parse_setting(s)  # a malformed setting fails before any scene is loaded
+    return B.run_view_bench("ray_classification.py", argv, args, bench_scene, markdown, kernels=RC._kernels())
 
 
 if __name__ == "__main__":

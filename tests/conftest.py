@@ -194,6 +194,46 @@ def box_points(scene, rng, n, grow=0.0, min_extent=0.0):
     return (lo - grow * ext + rng.random((n, 3)) * ext * (1 + 2 * grow)).astype(np.float32)
 
 
+def random_box_rays(scene, rng, n, grow=0.0, min_extent=0.0):
+    """(o, d): n rays from box_points(scene, rng, n, grow, min_extent) in random_dirs directions."""
+    o = box_points(scene, rng, n, grow, min_extent)
+    return o, random_dirs(rng, n)
+
+
+def aimed_and_random_rays(scene, rng, n, min_extent=0.0):
+    """(o, d): n rays from points of the scene box grown by half its extent per side; about half aimed
+    at a point inside the box (so that degenerate scenes still get hits), the rest in random
+    directions. d is not normalised."""
+    o = box_points(scene, rng, n, grow=0.5, min_extent=min_extent)
+    target = box_points(scene, rng, n, grow=0.0, min_extent=min_extent)
+    d = np.where(rng.random((n, 1)) < 0.5, target - o, random_dirs(rng, n)).astype(np.float32)
+    return o, d
+
+
+def signed_zero_dirs(off_axis=None):
+    """float32 directions whose zero components are +0.0 and -0.0 (the sign decides 1/d = +-inf in the
+    slab tests): for each axis a and sign s, s along a with both other components +0.0 or both -0.0;
+    with ``off_axis`` (a 3-vector) also s * off_axis with component a replaced by +0.0 or -0.0
+    (parallel to one slab only)."""
+    dirs = []
+    for a in range(3):
+        for s in (1.0, -1.0):
+            for z in (0.0, -0.0):
+                along = [z, z, z]
+                along[a] = s
+                dirs.append(along)
+                if off_axis is not None:
+                    across = [s * c for c in off_axis]
+                    across[a] = z
+                    dirs.append(across)
+    return np.array(dirs, np.float32)
+
+
+def every_origin_every_dir(origins, dirs):
+    """(o, d): one ray from each origin in each direction, origin-major."""
+    return np.repeat(origins, len(dirs), 0), np.tile(dirs, (len(origins), 1))
+
+
 def soup_scene(n=40, size=0.4, seed=0):
     """n random triangles of about ``size`` around centres in the unit cube."""
     rng = np.random.default_rng(seed)

@@ -149,12 +149,20 @@ def test_scenes_dir_env(monkeypatch, tmp_path):
     assert os.path.basename(wa.scenes_dir()) == "scenes"
 
 
+def random_triangles_and_rays(seed, n_rays, n_triangles=100):
+    """(scene, o, d): n_triangles triangles on 3 * n_triangles random vertices in the unit cube (shared
+    at random), n_rays rays from points of the cube in random, not normalised, directions."""
+    rng = np.random.default_rng(seed)
+    n_vertices = 3 * n_triangles
+    v = rng.random((n_vertices, 3)).astype(np.float32)
+    s = wa.Scene(v, rng.integers(0, n_vertices, (n_triangles, 3)))
+    o = rng.random((n_rays, 3)).astype(np.float32)
+    d = rng.normal(size=(n_rays, 3)).astype(np.float32)
+    return s, o, d
+
+
 def test_fast_triangle_test_matches_watertight_off_edges():
-    rng = np.random.default_rng(1)
-    v = rng.random((300, 3)).astype(np.float32)
-    s = wa.Scene(v, rng.integers(0, 300, (100, 3)))
-    o = rng.random((3000, 3)).astype(np.float32)
-    d = rng.normal(size=(3000, 3)).astype(np.float32)
+    s, o, d = random_triangles_and_rays(1, 3000)
     w = wa.build(s, "brute_force").trace(o, d)
     fst = wa.build(s, "brute_force", triangle_test="fast").trace(o, d)
     cmp = wa.compare(fst, w, s, o, d)
@@ -164,11 +172,7 @@ def test_fast_triangle_test_matches_watertight_off_edges():
 
 def test_compare_detects_planted_errors():
     """The oracle must flag a wrong result: a dropped hit, a wrong t, and a phantom hit."""
-    rng = np.random.default_rng(2)
-    v = rng.random((300, 3)).astype(np.float32)
-    s = wa.Scene(v, rng.integers(0, 300, (100, 3)))
-    o = rng.random((2000, 3)).astype(np.float32)
-    d = rng.normal(size=(2000, 3)).astype(np.float32)
+    s, o, d = random_triangles_and_rays(2, 2000)
     ref = wa.build(s, "brute_force").trace(o, d)
     bad = wa.Hits(ref.t.copy(), ref.prim.copy(), ref.u.copy(), ref.v.copy(), ref.cost.copy())
     hit_idx = np.flatnonzero(ref.prim >= 0)
@@ -188,11 +192,7 @@ def test_compare_detects_planted_errors():
 @pytest.mark.parametrize("kind", ALL_KINDS)
 def test_cuda_matches_cpu(kind):
     """The same kernels on CUDA: identical structure decisions, results within the comparison tolerance."""
-    rng = np.random.default_rng(3)
-    v = rng.random((900, 3)).astype(np.float32)
-    s = wa.Scene(v, rng.integers(0, 900, (300, 3)))
-    o = rng.random((4000, 3)).astype(np.float32)
-    d = rng.normal(size=(4000, 3)).astype(np.float32)
+    s, o, d = random_triangles_and_rays(3, 4000, n_triangles=300)
     cpu = wa.build(s, kind, device="cpu").trace(o, d)
     gpu_accel = wa.build(s, kind, device="cuda:0")
     gpu = gpu_accel.trace(o, d)

@@ -11,7 +11,7 @@ import warp_accel as wa
 from warp_accel.scenes.procedural import make_scene
 from warp_accel.kernels import bvh as K
 
-from conftest import box_points, build_cached, random_dirs
+from conftest import box_points, build_cached, check_against, every_origin_every_dir, random_dirs, signed_zero_dirs
 
 BUILDERS = ["binned_sah", "sweep_sah", "median"]
 TRAVERSALS = ["stackless", "ordered", "heap", "wide4"]
@@ -158,11 +158,7 @@ def check_wide(accel):
 
 def assert_agrees(scene, origins, dirs, tmin=0.0, tmax=np.inf, **params):
     for any_hit in (False, True):
-        accel = build_cached(scene, "bvh", **params)
-        ref = build_cached(scene, "brute_force")
-        hits = accel.trace(origins, dirs, tmin, tmax, any_hit=any_hit)
-        ref_hits = ref.trace(origins, dirs, tmin, tmax, any_hit=any_hit)
-        cmp = wa.compare(hits, ref_hits, scene, origins, dirs, tmin, tmax, any_hit=any_hit)
+        cmp, hits = check_against(scene, "bvh", origins, dirs, tmin, tmax, any_hit=any_hit, **params)
         assert cmp.ref_wrong == 0, cmp
         assert cmp.ours_wrong == 0, f"{params} any_hit={any_hit}: wrong rays {cmp.ours_wrong_rays[:10]}: {cmp}"
         # beyond the oracle's tolerance: hit/miss must match exactly
@@ -406,23 +402,9 @@ def test_sah_and_stats(soup):
 @pytest.mark.parametrize("traversal", TRAVERSALS)
 def test_signed_zero_directions(traversal, soup):
     rng = np.random.default_rng(SEED)
-    dirs = []
-    for a in range(3):
-        for s in (1.0, -1.0):
-            for z in (0.0, -0.0):
-                d = [z, z, z]
-                d[a] = s
-                dirs.append(d)
-            # two components nonzero, the third +-0
-            for z in (0.0, -0.0):
-                d = [s * 0.6, s * 0.8, s * 0.6]
-                d[a] = z
-                dirs.append(d)
-    dirs = np.array(dirs, np.float32)
+    dirs = signed_zero_dirs(off_axis=(0.6, 0.8, 0.6))  # also two components nonzero, the third +-0
     assert np.signbit(dirs[dirs == 0]).any()
-    origins = box_points(soup, rng, 120, grow=0.1)
-    o = np.repeat(origins, len(dirs), 0)
-    d = np.tile(dirs, (len(origins), 1))
+    o, d = every_origin_every_dir(box_points(soup, rng, 120, grow=0.1), dirs)
     assert_agrees(soup, o, d, traversal=traversal)
 
 

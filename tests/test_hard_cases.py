@@ -9,7 +9,7 @@ import pytest
 import warp_accel as wa
 from warp_accel.scenes.procedural import make_scene, with_degenerates
 
-from conftest import ALL_KINDS, box_points, check_against, random_dirs
+from conftest import ALL_KINDS, box_points, check_against, every_origin_every_dir, random_dirs, signed_zero_dirs
 
 RNG_SEED = 7
 
@@ -64,18 +64,9 @@ def test_closed_sphere_edges_and_vertices_from_inside(kind, sphere, record_prope
 @pytest.mark.parametrize("kind", ALL_KINDS)
 def test_axis_parallel_signed_zero(kind, soup):
     rng = np.random.default_rng(RNG_SEED)
-    axes = []
-    for a in range(3):
-        for s in (1.0, -1.0):
-            for z in (0.0, -0.0):
-                d = [z, z, z]
-                d[a] = s
-                axes.append(d)
-    dirs = np.array(axes, np.float32)
+    dirs = signed_zero_dirs()
     assert np.signbit(dirs).sum() > 6  # -0.0 really present
-    origins = box_points(soup, rng, 300, grow=0.1)
-    o = np.repeat(origins, len(dirs), 0)
-    d = np.tile(dirs, (len(origins), 1))
+    o, d = every_origin_every_dir(box_points(soup, rng, 300, grow=0.1), dirs)
     cmp, _ = check_against(soup, kind, o, d)
     assert_clean(cmp, kind)
 

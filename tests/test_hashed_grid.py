@@ -12,7 +12,7 @@ from warp_accel.params import BudgetError
 from warp_accel.scenes.procedural import make_scene
 
 import conftest
-from conftest import assert_finds_what_its_test_finds, unit, warp_grid_planes
+from conftest import assert_finds_what_its_test_finds, random_box_rays, unit, warp_grid_planes
 
 KIND = "hashed_grid"
 SEED = 23
@@ -136,8 +136,7 @@ def test_memory_below_uniform_grid_on_sparse_scenes():
 def test_agrees_with_brute_force_soup(hash, triangle_test):
     rng = np.random.default_rng(SEED)
     s = soup_scene(300, size=0.3)
-    o = box_points(s, rng, 3000)
-    d = unit(rng.normal(size=(3000, 3)))
+    o, d = random_box_rays(s, rng, 3000, grow=0.1)
     params = dict(hash=hash, triangle_test=triangle_test)
     assert_finds_what_its_test_finds(s, KIND, params, o, d, label="soup")
     # the uniform grid's walk over the same cells and references: the same cost ray by ray

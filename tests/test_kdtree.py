@@ -11,7 +11,8 @@ from warp_accel.kernels import kdtree as K
 from warp_accel.kernels.geometry import Hit  # noqa: F401  (the user kernel's return type)
 
 import conftest
-from conftest import build_cached, check_against, random_dirs
+from conftest import (aimed_and_random_rays, build_cached, check_against, every_origin_every_dir, random_dirs,
+                      signed_zero_dirs)
 
 TRAVERSALS = ["stack", "restart"]
 RNG_SEED = 11
@@ -44,8 +45,11 @@ def tri_box_overlap_np(tv, lo, hi, shrink=1e-5):
     return ok
 
 
+BOX_MIN_EXTENT = 1e-3  # flat scenes get a box of some thickness to put origins in
+
+
 def box_points(scene, rng, n, grow=0.1):
-    return conftest.box_points(scene, rng, n, grow, min_extent=1e-3)
+    return conftest.box_points(scene, rng, n, grow, min_extent=BOX_MIN_EXTENT)
 
 
 def check(scene, o, d, traversal, any_hit=False, tmin=0.0, tmax=np.inf, **params):
@@ -225,23 +229,12 @@ def test_icosphere_from_inside_never_escapes(traversal):
 @pytest.mark.parametrize("traversal", TRAVERSALS)
 def test_signed_zero_directions(soup, traversal):
     rng = np.random.default_rng(RNG_SEED)
-    dirs = []
-    for a in range(3):
-        for s in (1.0, -1.0):
-            for z in (0.0, -0.0):
-                d = [z, z, z]
-                d[a] = s
-                dirs.append(d)
-                d2 = [s, s, s]
-                d2[a] = z  # diagonal in the other two axes, +-0 in this one
-                dirs.append(d2)
-    dirs = np.array(dirs, np.float32)
+    dirs = signed_zero_dirs(off_axis=(1.0, 1.0, 1.0))  # also diagonal in two axes, +-0 in the third
     assert np.signbit(dirs).sum() > 12
     origins = box_points(soup, rng, 200, grow=0.1)
     # half of the origins on triangle vertices: rays along the axes graze shared edges
     origins[:100] = soup.tri_vertices[rng.integers(0, soup.num_triangles, 100), rng.integers(0, 3, 100)]
-    o = np.repeat(origins, len(dirs), 0)
-    d = np.tile(dirs, (len(origins), 1))
+    o, d = every_origin_every_dir(origins, dirs)
     for any_hit in (False, True):
         check(soup, o, d, traversal, any_hit=any_hit)
 
@@ -285,10 +278,7 @@ def test_degenerate_scenes(make, traversal):
     assert accel.stats["depth"] <= accel.stats["max_depth"]
     assert accel.stats["references"] <= 8.0 * scene.num_triangles
     rng = np.random.default_rng(RNG_SEED)
-    n = 1500
-    o = box_points(scene, rng, n, grow=0.5)
-    target = box_points(scene, rng, n, grow=0.0)
-    d = np.where(rng.random((n, 1)) < 0.5, target - o, random_dirs(rng, n)).astype(np.float32)
+    o, d = aimed_and_random_rays(scene, rng, 1500, min_extent=BOX_MIN_EXTENT)
     for any_hit in (False, True):
         hits, _ = check(scene, o, d, traversal, any_hit=any_hit)
     assert hits.hit.sum() > 0

@@ -10,8 +10,8 @@ from warp_accel.kernels import octree as K
 from warp_accel.params import BudgetError
 from warp_accel.scenes.procedural import make_scene
 
-from conftest import build_cached
-from test_kdtree import box_points, identical_triangles, lattice_scene, random_dirs, tri_box_overlap_np
+from conftest import aimed_and_random_rays, build_cached
+from test_kdtree import BOX_MIN_EXTENT, box_points, identical_triangles, lattice_scene, random_dirs, tri_box_overlap_np
 from test_kdtree import room, soup  # noqa: F401  (the same module fixtures)
 
 RNG_SEED = 23
@@ -187,10 +187,7 @@ def test_degenerate_scenes(make):
     accel = build_cached(scene, "octree")
     assert accel.stats["depth"] <= accel.stats["max_depth"]
     rng = np.random.default_rng(RNG_SEED)
-    n = 1500
-    o = box_points(scene, rng, n, grow=0.5)
-    target = box_points(scene, rng, n, grow=0.0)
-    d = np.where(rng.random((n, 1)) < 0.5, target - o, random_dirs(rng, n)).astype(np.float32)
+    o, d = aimed_and_random_rays(scene, rng, 1500, min_extent=BOX_MIN_EXTENT)
     for any_hit in (False, True):
         hits, _ = check(scene, o, d, any_hit=any_hit)
     assert hits.hit.sum() > 0

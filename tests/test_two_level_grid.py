@@ -10,7 +10,7 @@ from warp_accel import rays
 from warp_accel.kernels import two_level_grid as K
 from warp_accel.scenes.procedural import make_scene
 
-from conftest import check_against, random_dirs
+from conftest import check_against, every_origin_every_dir, random_dirs, signed_zero_dirs
 
 KIND = "two_level_grid"
 
@@ -192,17 +192,9 @@ def test_icosphere_from_inside_no_escapes():
 def test_axis_parallel_signed_zero_rays():
     scene = tri_soup(4, 300)
     rng = np.random.default_rng(4)
-    dirs = []
-    for a in range(3):
-        for s in (1.0, -1.0):
-            for z in (0.0, -0.0):
-                d = [z, z, z]
-                d[a] = s
-                dirs.append(d)
-    dirs = np.array(dirs, np.float32)
+    dirs = signed_zero_dirs()
     assert np.signbit(dirs).sum() > 6
-    o = np.repeat((rng.random((200, 3)) * 1.2 - 0.1).astype(np.float32), len(dirs), 0)
-    d = np.tile(dirs, (200, 1))
+    o, d = every_origin_every_dir((rng.random((200, 3)) * 1.2 - 0.1).astype(np.float32), dirs)
     for any_hit in (False, True):
         cmp, _ = check_against(scene, KIND, o, d, any_hit=any_hit)
         assert_clean(cmp)

@@ -150,8 +150,7 @@ def agree(scene, o, d, tmin=0.0, tmax=np.inf, triangle_test="watertight", **para
 def test_agrees_with_brute_force_soup(mailbox, triangle_test):
     rng = np.random.default_rng(SEED)
     s = soup_scene(300, size=0.3)
-    o = box_points(s, rng, 3000)
-    d = unit(rng.normal(size=(3000, 3)))
+    o, d = conftest.random_box_rays(s, rng, 3000, grow=0.1)
     agree(s, o, d, triangle_test=triangle_test, mailbox=mailbox, density=3.0)
 
 

@@ -194,18 +194,55 @@ def ray_flag(o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> int:
     return 0
 
 
+@wp.struct
+class RayBatch:
+    """The rays of one batch launch: origins, directions and their [tmin, tmax), per ray (tmins,
+    tmaxs) or, where that array is empty, one scalar for all (tmin_s, tmax_s: no n-sized interval
+    arrays made for the common scalar call). Built by accel.ray_batch."""
+
+    origins: wp.array(dtype=wp.vec3)
+    directions: wp.array(dtype=wp.vec3)
+    tmins: wp.array(dtype=float)
+    tmaxs: wp.array(dtype=float)
+    tmin_s: float
+    tmax_s: float
+
+
+@wp.struct
+class HitArrays:
+    """Per-ray results of a batch launch (the Hits fields; cost = visits + tests). instance is written
+    only by the instanced trace kernel. Built by accel.hit_arrays."""
+
+    t: wp.array(dtype=float)
+    prim: wp.array(dtype=int)
+    instance: wp.array(dtype=int)
+    u: wp.array(dtype=float)
+    v: wp.array(dtype=float)
+    cost: wp.array(dtype=int)
+    tests: wp.array(dtype=int)
+
+
 @wp.func
-def ray_interval(tmins: wp.array(dtype=float), tmaxs: wp.array(dtype=float), tmin_s: float, tmax_s: float,
-                 i: int) -> wp.vec2:
-    """Ray i's [tmin, tmax): per-ray arrays, or the scalars when the arrays are empty (no n-sized
-    interval arrays made for the common scalar call)."""
-    t0 = tmin_s
-    t1 = tmax_s
-    if tmins.shape[0] > 0:
-        t0 = tmins[i]
-    if tmaxs.shape[0] > 0:
-        t1 = tmaxs[i]
+def ray_interval(rays: RayBatch, i: int) -> wp.vec2:
+    """Ray i's [tmin, tmax)."""
+    t0 = rays.tmin_s
+    t1 = rays.tmax_s
+    if rays.tmins.shape[0] > 0:
+        t0 = rays.tmins[i]
+    if rays.tmaxs.shape[0] > 0:
+        t1 = rays.tmaxs[i]
     return wp.vec2(t0, t1)
+
+
+@wp.func
+def store_hit(out: HitArrays, i: int, t: float, prim: int, u: float, v: float, visits: int, tests: int):
+    """Ray i's result (t in the caller's units: the traversal's t times the direction's rescale)."""
+    out.t[i] = t
+    out.prim[i] = prim
+    out.u[i] = u
+    out.v[i] = v
+    out.cost[i] = visits + tests
+    out.tests[i] = tests
 
 
 @wp.func
@@ -219,12 +256,10 @@ def record_bad_ray(o: wp.vec3, d: wp.vec3, tmin: float, tmax: float, i: int, bad
 
 
 @wp.kernel
-def bad_ray_code(origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
-                 tmins: wp.array(dtype=float), tmaxs: wp.array(dtype=float), tmin_s: float, tmax_s: float,
-                 bad: wp.array(dtype=int)):
+def bad_ray_code(rays: RayBatch, bad: wp.array(dtype=int)):
     i = bad[1]
-    t = ray_interval(tmins, tmaxs, tmin_s, tmax_s, i)
-    bad[2] = ray_flag(origins[i], directions[i], t[0], t[1])
+    t = ray_interval(rays, i)
+    bad[2] = ray_flag(rays.origins[i], rays.directions[i], t[0], t[1])
 
 
 @wp.func

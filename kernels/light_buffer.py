@@ -38,7 +38,7 @@ Why a query that uses the lists is exact (the build is conservative, float64 thr
 import warp as wp
 
 from .bvh import BvhHandle, bvh_closest_hit, bvh_ray, finish, traverse_wide4
-from .geometry import INF, Hit, Ray, Triangles, empty_hit, ray_interval, ray_valid, test_prim
+from .geometry import INF, Hit, Ray, RayBatch, Triangles, empty_hit, ray_interval, ray_valid, test_prim
 
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
@@ -394,10 +394,8 @@ def light_buffer_closest_hit(lb: LightBufferHandle, o: wp.vec3, d: wp.vec3, tmin
 
 
 @wp.kernel
-def segment_cells_kernel(lb: LightBufferHandle, origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
-                         tmins: wp.array(dtype=float), tmaxs: wp.array(dtype=float), tmin_s: float, tmax_s: float,
-                         out: wp.array(dtype=int)):
+def segment_cells_kernel(lb: LightBufferHandle, rays: RayBatch, out: wp.array(dtype=int)):
     i = wp.tid()
-    t = ray_interval(tmins, tmaxs, tmin_s, tmax_s, i)
-    key, far = segment_cell(lb, origins[i], directions[i], t[0], t[1])
+    t = ray_interval(rays, i)
+    key, far = segment_cell(lb, rays.origins[i], rays.directions[i], t[0], t[1])
     out[i] = key

@@ -28,8 +28,8 @@ structs in Warp); Ray records are rebuilt from them in one place (packet_ray).""
 import warp as wp
 
 from .bvh import WIDE_STACK_SIZE, BvhHandle, Bvh4Node, WStackI, bvh_ray, finish, order2, ray_box4
-from .geometry import (INF, SLAB_PAD, Hit, Ray, direction_scale, empty_hit, ray_box, ray_interval, ray_valid,
-                       record_bad_ray, test_prim)
+from .geometry import (INF, SLAB_PAD, Hit, HitArrays, Ray, RayBatch, direction_scale, empty_hit, ray_box,
+                       ray_interval, ray_valid, record_bad_ray, store_hit, test_prim)
 
 # fuse_fp off as in the trace kernel (accel.make_trace_kernel): the same box and triangle values bit for bit
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
@@ -128,12 +128,7 @@ def packet_index(tid: int, first: int, stride: int) -> int:
 @wp.kernel
 def trace_packets_kernel(
     h: BvhHandle,
-    origins: wp.array(dtype=wp.vec3),
-    directions: wp.array(dtype=wp.vec3),
-    tmins: wp.array(dtype=float),
-    tmaxs: wp.array(dtype=float),
-    tmin_s: float,
-    tmax_s: float,
+    rays: RayBatch,
     height: int,
     width: int,
     ph: int,
@@ -142,19 +137,13 @@ def trace_packets_kernel(
     use_ia: int,
     first: int,
     stride: int,
-    out_t: wp.array(dtype=float),
-    out_prim: wp.array(dtype=int),
-    out_u: wp.array(dtype=float),
-    out_v: wp.array(dtype=float),
-    out_cost: wp.array(dtype=int),
-    out_tests: wp.array(dtype=int),
+    out: HitArrays,
     out_fetch: wp.array(dtype=int),
     validate: int,
     bad: wp.array(dtype=int),
 ):
     """Packet p (ph x pw pixels of the height x width grid, row-major rays) traced together. Results
-    per ray as the trace kernel writes them (t back in the caller's scale, cost = box tests +
-    triangle tests); out_fetch: wide nodes the packet visited (shared by its rays)."""
+    per ray as the trace kernel writes them (cost = box tests + triangle tests); out_fetch: wide nodes the packet visited (shared by its rays)."""
     p = packet_index(wp.tid(), first, stride)
     pcols = (width + pw - 1) // pw
     npk = ((height + ph - 1) // ph) * pcols
@@ -207,15 +196,15 @@ def trace_packets_kernel(
         if yy < height and xx < width:
             i = yy * width + xx
             ridx[r] = i
-            t = ray_interval(tmins, tmaxs, tmin_s, tmax_s, i)
+            t = ray_interval(rays, i)
             if validate != 0:
-                record_bad_ray(origins[i], directions[i], t[0], t[1], i, bad)
+                record_bad_ray(rays.origins[i], rays.directions[i], t[0], t[1], i, bad)
             # the trace kernel's exact power-of-two rescale (identical rays for the traversal)
-            s = direction_scale(directions[i])
-            d = directions[i] * s
+            s = direction_scale(rays.directions[i])
+            d = rays.directions[i] * s
             tmin = t[0] / s
             tmax = t[1] / s
-            ray = bvh_ray(h, origins[i], d)
+            ray = bvh_ray(h, rays.origins[i], d)
             rscale[r] = s
             if ray_valid(ray) and tmin < tmax:  # an empty interval (e.g. tmin = tmax = 0) never hits
                 ractive[r] = 1
@@ -388,10 +377,5 @@ def trace_packets_kernel(
                 best.u = ru[r]
                 best.v = rv[r]
                 best = finish(h, best)
-            out_t[i] = best.t * rscale[r]
-            out_prim[i] = best.prim
-            out_u[i] = best.u
-            out_v[i] = best.v
-            out_cost[i] = rboxes[r] + rtests[r]
-            out_tests[i] = rtests[r]
+            store_hit(out, i, best.t * rscale[r], best.prim, best.u, best.v, rboxes[r], rtests[r])
             out_fetch[i] = fetches

@@ -36,8 +36,8 @@ ties may differ, as for the BVH); any-hit stops at the first hit. The assumption
 import warp as wp
 
 from .bvh import BvhHandle, bvh_any_hit, bvh_closest_hit, bvh_ray, f32_down, finish
-from .geometry import (BOX_SLACK_REL, direction_scale, dominant_axis, empty_hit, ray_flag, ray_interval,
-                       ray_valid, record_bad_ray, test_prim)
+from .geometry import (BOX_SLACK_REL, HitArrays, RayBatch, direction_scale, dominant_axis, empty_hit, ray_flag,
+                       ray_interval, ray_valid, record_bad_ray, store_hit, test_prim)
 from .light_buffer import slot_vertices
 
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
@@ -75,14 +75,13 @@ def grid_cell(x: wp.float64, lo: wp.float64, inv: wp.float64, n: int) -> int:
 
 
 @wp.kernel
-def classify_kernel(g: ClassifyGrid, origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
-                    tmins: wp.array(dtype=float), tmaxs: wp.array(dtype=float), tmin_s: float, tmax_s: float,
-                    validate: int, bad: wp.array(dtype=int), keys: wp.array(dtype=int), vals: wp.array(dtype=int)):
+def classify_kernel(g: ClassifyGrid, rays: RayBatch, validate: int, bad: wp.array(dtype=int), keys: wp.array(dtype=int),
+                    vals: wp.array(dtype=int)):
     """keys[i]: ray i's 5D cell key (invalid_key for an invalid ray), vals[i] = i (to be sorted)."""
     i = wp.tid()
-    o = origins[i]
-    d = directions[i]
-    t = ray_interval(tmins, tmaxs, tmin_s, tmax_s, i)
+    o = rays.origins[i]
+    d = rays.directions[i]
+    t = ray_interval(rays, i)
     vals[i] = i
     if ray_flag(o, d, t[0], t[1]) != 0:
         if validate != 0:
@@ -327,12 +326,8 @@ def emit_candidates(g: ClassifyGrid, h: BvhHandle, keys: wp.array(dtype=int), va
 @wp.kernel
 def trace_cells(h: BvhHandle, vals: wp.array(dtype=int), n_rays: int, first: wp.array(dtype=int), cells: int,
                 counts: wp.array(dtype=int), offsets: wp.array(dtype=int), cands: wp.array(dtype=int),
-                entry: wp.array(dtype=float), origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
-                tmins: wp.array(dtype=float), tmaxs: wp.array(dtype=float), tmin_s: float, tmax_s: float,
-                any_hit: int, first_block: int, stride: int, out_t: wp.array(dtype=float),
-                out_prim: wp.array(dtype=int), out_u: wp.array(dtype=float), out_v: wp.array(dtype=float),
-                out_cost: wp.array(dtype=int), out_tests: wp.array(dtype=int), ray_cell: wp.array(dtype=int),
-                bad: wp.array(dtype=int)):
+                entry: wp.array(dtype=float), rays: RayBatch, any_hit: int, first_block: int, stride: int,
+                out: HitArrays, ray_cell: wp.array(dtype=int), bad: wp.array(dtype=int)):
     """Sorted ray j (blocks interleaved over host threads as the trace kernel): its cell's
     candidates, or the BVH's traversal for a cell marked -1. ray_cell[ray]: its cell (-1: BVH)."""
     tid = wp.tid()
@@ -350,11 +345,11 @@ def trace_cells(h: BvhHandle, vals: wp.array(dtype=int), n_rays: int, first: wp.
             hi = mid
     c = lo
     i = vals[j]
-    t = ray_interval(tmins, tmaxs, tmin_s, tmax_s, i)
+    t = ray_interval(rays, i)
     # the trace kernel's exact power-of-two rescale (same results as accel.trace)
-    s = direction_scale(directions[i])
-    d = directions[i] * s
-    o = origins[i]
+    s = direction_scale(rays.directions[i])
+    d = rays.directions[i] * s
+    o = rays.origins[i]
     n = counts[c]
     r = empty_hit()
     if n < 0:
@@ -382,11 +377,6 @@ def trace_cells(h: BvhHandle, vals: wp.array(dtype=int), n_rays: int, first: wp.
                 if any_hit != 0 and r.prim >= 0:
                     break
             r = finish(h, r)
-    out_t[i] = r.t * s
-    out_prim[i] = r.prim
-    out_u[i] = r.u
-    out_v[i] = r.v
-    out_cost[i] = r.cost + r.tests
-    out_tests[i] = r.tests
+    store_hit(out, i, r.t * s, r.prim, r.u, r.v, r.cost, r.tests)
     if r.capped != 0:
         wp.atomic_add(bad, 3, 1)

@@ -81,10 +81,10 @@ INTERLEAVE_BLOCK = wp.constant(64)
 
 def make_trace_kernel(handle_type, closest_fn, any_fn, with_instance=False):
     """One batch kernel per structure: ray i of the (sub)range calls the structure's query. With
-    ``with_instance`` the query returns an InstanceHit and its instance index goes to ``out_inst``
-    (otherwise that array is never touched: pass any int array)."""
+    ``with_instance`` the query returns an InstanceHit and its instance index goes to
+    ``out.instance`` (otherwise that array is never touched)."""
     from .kernels.geometry import Hit, direction_scale  # noqa: F401  (kernel closure needs the type importable)
-    from .kernels.geometry import ray_interval, record_bad_ray
+    from .kernels.geometry import HitArrays, RayBatch, ray_interval, record_bad_ray, store_hit
 
     WITH_INSTANCE = bool(with_instance)
 
@@ -93,53 +93,30 @@ def make_trace_kernel(handle_type, closest_fn, any_fn, with_instance=False):
     # no backward pass: nothing differentiates through a query, and its generated gradient code
     # cost a third of the trace kernels' compile time (measured)
     @wp.kernel(module="unique", module_options={"fuse_fp": False, "enable_backward": False})
-    def trace_kernel(
-        handle: handle_type,
-        origins: wp.array(dtype=wp.vec3),
-        directions: wp.array(dtype=wp.vec3),
-        tmins: wp.array(dtype=float),
-        tmaxs: wp.array(dtype=float),
-        tmin_s: float,
-        tmax_s: float,
-        any_hit: int,
-        first: int,
-        stride: int,
-        out_t: wp.array(dtype=float),
-        out_prim: wp.array(dtype=int),
-        out_inst: wp.array(dtype=int),
-        out_u: wp.array(dtype=float),
-        out_v: wp.array(dtype=float),
-        out_cost: wp.array(dtype=int),
-        out_tests: wp.array(dtype=int),
-        validate: int,
-        bad: wp.array(dtype=int),
-    ):
+    def trace_kernel(handle: handle_type, rays: RayBatch, any_hit: int, first: int, stride: int, out: HitArrays,
+                     validate: int, bad: wp.array(dtype=int)):
         # blocks of INTERLEAVE_BLOCK rays, block first, first + stride, ...: one launch per host
         # thread, interleaved so every thread gets a fair share of the expensive rays; whole blocks
         # so that two threads never write the same cache lines
         tid = wp.tid()
         i = ((tid // INTERLEAVE_BLOCK) * stride + first) * INTERLEAVE_BLOCK + tid % INTERLEAVE_BLOCK
-        if i >= origins.shape[0]:
+        if i >= rays.origins.shape[0]:
             return
-        t = ray_interval(tmins, tmaxs, tmin_s, tmax_s, i)
+        o = rays.origins[i]
+        t = ray_interval(rays, i)
         if validate != 0:
-            record_bad_ray(origins[i], directions[i], t[0], t[1], i, bad)
+            record_bad_ray(o, rays.directions[i], t[0], t[1], i, bad)
         # exact power-of-two rescale: identical results for ordinary directions, and directions whose
         # components are all tiny (e.g. (0, 0, 1e-30)) are not mistaken for zero
-        s = direction_scale(directions[i])
-        d = directions[i] * s
+        s = direction_scale(rays.directions[i])
+        d = rays.directions[i] * s
         if any_hit != 0:
-            h = any_fn(handle, origins[i], d, t[0] / s, t[1] / s)
+            h = any_fn(handle, o, d, t[0] / s, t[1] / s)
         else:
-            h = closest_fn(handle, origins[i], d, t[0] / s, t[1] / s)
-        out_t[i] = h.t * s
-        out_prim[i] = h.prim
+            h = closest_fn(handle, o, d, t[0] / s, t[1] / s)
+        store_hit(out, i, h.t * s, h.prim, h.u, h.v, h.cost, h.tests)
         if wp.static(WITH_INSTANCE):
-            out_inst[i] = h.instance
-        out_u[i] = h.u
-        out_v[i] = h.v
-        out_cost[i] = h.cost + h.tests
-        out_tests[i] = h.tests
+            out.instance[i] = h.instance
         if h.capped != 0:
             wp.atomic_add(bad, 3, 1)
 
@@ -157,16 +134,13 @@ def launch_trace(kernel, handle, dev, o, d, t0, t1, any_hit, out, threads, flags
     validate = 0 if flags is None else 1
     if flags is None:
         flags = new_bad_ray_record(dev)
-    a0, s0 = interval_args(t0, dev)
-    a1, s1 = interval_args(t1, dev)
+    rays = ray_batch(o, d, t0, t1, dev)
+    hits = hit_arrays(out)
     flag = 1 if any_hit else 0
-    inst = out.get("instance", out["prim"])  # never written without with_instance
     block = int(INTERLEAVE_BLOCK)
 
     def launch(first, stride, count):
-        wp.launch(kernel, count * block,
-                  [handle, o, d, a0, a1, s0, s1, flag, first, stride, out["t"], out["prim"], inst, out["u"],
-                   out["v"], out["cost"], out["tests"], validate, flags], device=dev)
+        wp.launch(kernel, count * block, [handle, rays, flag, first, stride, hits, validate, flags], device=dev)
 
     parallel.run_interleaved(launch, (n + block - 1) // block, threads if dev.is_cpu else 1)
     wp.synchronize_device(dev)
@@ -277,7 +251,7 @@ def _interval(x, name, shape, n, device):
         v = float(a)
         if np.isnan(v):
             raise ValueError(f"{name} is NaN")
-        return np.float32(v)  # passed to the kernel as a scalar (see interval_args)
+        return np.float32(v)  # passed to the kernel as a scalar (see ray_batch)
     if a.shape != tuple(shape):
         raise ValueError(f"{name} must be a scalar or have the rays' leading shape {tuple(shape)}, got {a.shape}")
     return wp.array(np.ascontiguousarray(a.reshape(-1), dtype=np.float32), dtype=float, device=device)
@@ -286,14 +260,40 @@ def _interval(x, name, shape, n, device):
 _EMPTY_INTERVALS = {}
 
 
-def interval_args(t, device):
-    """(array, scalar) kernel arguments for a ray interval end given as a per-ray array or a scalar."""
+def ray_batch(o, d, t0, t1, device):
+    """The kernels' RayBatch of device arrays o, d and interval ends t0, t1 (each a per-ray float
+    array or a scalar)."""
+    from .kernels.geometry import RayBatch
+
+    rays = RayBatch()
+    rays.origins = o
+    rays.directions = d
+    rays.tmins, rays.tmin_s = _interval_arg(t0, device)
+    rays.tmaxs, rays.tmax_s = _interval_arg(t1, device)
+    return rays
+
+
+def _interval_arg(t, device):
+    """(array, scalar) for a ray interval end given as a per-ray array or a scalar (then the array is
+    empty)."""
     if isinstance(t, wp.array):
         return t, 0.0
     key = str(device)
     if key not in _EMPTY_INTERVALS:
         _EMPTY_INTERVALS[key] = wp.empty(0, dtype=float, device=device)
     return _EMPTY_INTERVALS[key], float(t)
+
+
+def hit_arrays(out):
+    """The kernels' HitArrays of the result dict ``out`` (t, prim, u, v, cost, tests and optionally
+    instance arrays; without instance, prim stands in: only the instanced trace kernel writes it)."""
+    from .kernels.geometry import HitArrays
+
+    hits = HitArrays()
+    for name in ("t", "prim", "u", "v", "cost", "tests"):
+        setattr(hits, name, out[name])
+    hits.instance = out.get("instance", out["prim"])
+    return hits
 
 
 def new_bad_ray_record(device):
@@ -322,9 +322,7 @@ def raise_for_bad_rays(bad, rays):
         return
     from .kernels.geometry import bad_ray_code
 
-    a0, s0 = interval_args(rays.t0, bad.device)
-    a1, s1 = interval_args(rays.t1, bad.device)
-    wp.launch(bad_ray_code, 1, [rays.o, rays.d, a0, a1, s0, s1, bad], device=bad.device)
+    wp.launch(bad_ray_code, 1, [ray_batch(rays.o, rays.d, rays.t0, rays.t1, bad.device), bad], device=bad.device)
     code = int(bad.numpy()[2])
     where = tuple(int(i) for i in np.unravel_index(first, rays.shape)) if len(rays.shape) > 1 else first
     raise ValueError(f"{count} invalid rays; first: ray {where}: {RAY_FLAG_MESSAGES[code]}")

@@ -24,7 +24,7 @@ import time
 import numpy as np
 import warp as wp
 
-from .accel import Accel, interval_args, _Rays
+from .accel import Accel, _Rays, ray_batch
 from .params import Param, check_budget
 from .packets import check_accel
 
@@ -200,11 +200,9 @@ class LightBuffer(Accel):
         LK = _kernels()
         rays = _Rays(origins, directions, tmin, tmax, self.device)
         out = wp.empty(rays.n, dtype=int, device=self.device)
-        a0, s0 = interval_args(rays.t0, self.device)
-        a1, s1 = interval_args(rays.t1, self.device)
         if rays.n:
-            wp.launch(LK.segment_cells_kernel, rays.n, [self.handle, rays.o, rays.d, a0, a1, s0, s1, out],
-                      device=self.device)
+            wp.launch(LK.segment_cells_kernel, rays.n,
+                      [self.handle, ray_batch(rays.o, rays.d, rays.t0, rays.t1, self.device), out], device=self.device)
         return out.numpy().reshape(rays.shape)
 
 

@@ -26,7 +26,7 @@ import numpy as np
 import warp as wp
 
 from . import parallel
-from .accel import Hits, _Rays, interval_args, new_bad_ray_record, note_capped, raise_for_bad_rays
+from .accel import Hits, _Rays, hit_arrays, new_bad_ray_record, note_capped, raise_for_bad_rays, ray_batch
 
 PACKET_MAX = 16
 
@@ -103,17 +103,16 @@ def trace_packets_device(accel, o, d, t0, t1, shape, packet, any_hit, out, threa
     validate = 0 if flags is None else 1
     if flags is None:
         flags = new_bad_ray_record(dev)
-    a0, s0 = interval_args(t0, dev)
-    a1, s1 = interval_args(t1, dev)
+    rays = ray_batch(o, d, t0, t1, dev)
+    hits = hit_arrays(out)
     npk = (-(-height // ph)) * (-(-width // pw))
     block = int(PK.BLOCK)
     handle = accel.handle
 
     def launch(first, stride, count):
         wp.launch(PK.trace_packets_kernel, count * block,
-                  [handle, o, d, a0, a1, s0, s1, height, width, ph, pw, 1 if any_hit else 0, 1 if ia else 0, first,
-                   stride, out["t"], out["prim"], out["u"], out["v"], out["cost"], out["tests"], out["fetches"],
-                   validate, flags], device=dev)
+                  [handle, rays, height, width, ph, pw, 1 if any_hit else 0, 1 if ia else 0, first, stride, hits,
+                   out["fetches"], validate, flags], device=dev)
 
     parallel.run_interleaved(launch, -(-npk // block), threads if dev.is_cpu else 1)
     wp.synchronize_device(dev)

@@ -30,7 +30,7 @@ import numpy as np
 import warp as wp
 
 from . import parallel
-from .accel import Hits, _Rays, interval_args, new_bad_ray_record, note_capped, raise_for_bad_rays
+from .accel import Hits, _Rays, hit_arrays, new_bad_ray_record, note_capped, raise_for_bad_rays, ray_batch
 from .packets import check_accel
 from .params import check_budget
 
@@ -118,8 +118,7 @@ def classify_and_trace_device(accel, o, d, t0, t1, any_hit, out, resolution=8, d
     validate = 0 if flags is None else 1
     if flags is None:
         flags = new_bad_ray_record(dev)
-    a0, s0 = interval_args(t0, dev)
-    a1, s1 = interval_args(t1, dev)
+    rays = ray_batch(o, d, t0, t1, dev)
     times = {}
     mem = ray_bytes(n)
     check_budget("ray_classification", mem, budget, f"the per-ray arrays of {n} rays")
@@ -139,7 +138,7 @@ def classify_and_trace_device(accel, o, d, t0, t1, any_hit, out, resolution=8, d
     g.invalid_key = 6 * dr * dr * r**3
     keys = wp.empty(2 * n, dtype=int, device=dev)
     vals = wp.empty(2 * n, dtype=int, device=dev)
-    wp.launch(RK.classify_kernel, n, [g, o, d, a0, a1, s0, s1, validate, flags, keys, vals], device=dev)
+    wp.launch(RK.classify_kernel, n, [g, rays, validate, flags, keys, vals], device=dev)
     if n > 1:
         wp.utils.radix_sort_pairs(keys, vals, n)
     heads = wp.empty(n, dtype=int, device=dev)
@@ -180,12 +179,12 @@ def classify_and_trace_device(accel, o, d, t0, t1, any_hit, out, resolution=8, d
     t = time.perf_counter()
     block = int(RK.BLOCK)
     flag = 1 if any_hit else 0
+    hits = hit_arrays(out)
 
     def launch(first_block, stride, count):
         wp.launch(RK.trace_cells, count * block,
-                  [h, vals, n, first, cells, counts, offsets, cands, entry, o, d, a0, a1, s0, s1, flag, first_block, stride,
-                   out["t"], out["prim"], out["u"], out["v"], out["cost"], out["tests"], ray_cell, flags],
-                  device=dev)
+                  [h, vals, n, first, cells, counts, offsets, cands, entry, rays, flag, first_block, stride, hits,
+                   ray_cell, flags], device=dev)
 
     parallel.run_interleaved(launch, -(-n // block), threads if dev.is_cpu else 1)
     wp.synchronize_device(dev)

@@ -37,14 +37,12 @@ import warp as wp
 
 from .geometry import INF, Hit, Ray, Triangles, empty_hit, ray_queries, ray_valid, test_prim
 from .bvh import longest_axis
-from .kdtree import bin_of, box_area, padded_interval, plane_pad, plane_recips
+from .kdtree import MAX_STEPS, bin_of, box_area, close_walk, padded_interval, plane_pad, plane_recips
 
 # The traversal pushes at most one node per tree level: the builder caps the depth at this size.
 STACK_SIZE = wp.constant(64)
 LEAF_FLAG = wp.constant(3)
 NODE_WORDS = wp.constant(3)
-# A safety cap only: the traversal visits every node at most once.
-MAX_STEPS = wp.constant(1 << 28)
 # Candidate-box halvings without a separating split before a node falls back to the index split
 # (float32 halving of an extent reaches one ulp in < 280 steps; 64 covers any real distribution).
 HALVING_CAP = wp.constant(64)
@@ -484,15 +482,7 @@ def bih_traverse(h: Bih, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hi
                 break
         if not found:
             break
-    if steps >= MAX_STEPS:
-        capped = 1  # the safety cap (see MAX_STEPS): never expected
-    best.capped = capped
-    best.cost = best.cost + steps
-    if best.prim < 0:
-        best.t = INF
-    else:
-        best.prim = h.tri_ids[best.prim]
-    return best
+    return close_walk(best, steps, capped, h.tri_ids)  # MAX_STEPS (kdtree's): a safety cap, every node is visited once
 
 
 # the in-kernel queries: any direction length, and the pair for the trace kernel's prescaled directions

@@ -92,15 +92,12 @@ class InstanceHit:
 
 @wp.func
 def empty_instance_hit() -> InstanceHit:
+    """A miss with zero counters: InstanceHit() is value-initialised (zeros) by Warp's generated C++
+    (T()), so only the fields that are not zero on a miss are set."""
     h = InstanceHit()
     h.t = INF
     h.prim = -1
     h.instance = -1
-    h.u = 0.0
-    h.v = 0.0
-    h.cost = 0
-    h.tests = 0
-    h.capped = 0
     return h
 
 

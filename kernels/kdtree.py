@@ -698,8 +698,10 @@ def reorder_prims(words: wp.array(dtype=int), off: wp.array(dtype=int), prims: w
 
 
 # ---------------------------------------------------------------- traversal
-@wp.func
-def test_leaf(h: KdTree, ray: Ray, w0: int, w1: int, tmin: float, best: Hit, any_hit: int) -> Hit:
+@wp.func(inline=True)
+def test_leaf(h: KdTree, ray: Ray, w0: int, w1: int, tmin: float, tn: float, best: Hit, any_hit: int):
+    """(best hit, grazing): the leaf's triangles tested; grazing: a new best hit before tn, the
+    start of the leaf's interval (see kdtree_stack: from then on no interval is cut by t)."""
     out = best
     n = leaf_count(w0)
     off = leaf_offset(w1)
@@ -707,6 +709,42 @@ def test_leaf(h: KdTree, ray: Ray, w0: int, w1: int, tmin: float, best: Hit, any
         out = test_prim(h.tris, ray, h.prims[off + q], tmin, out)
         if any_hit != 0 and out.prim >= 0:
             break
+    return out, out.t < best.t and out.t < tn
+
+
+@wp.func(inline=True)
+def split_step(words: wp.array(dtype=int), splits: wp.array(dtype=float), node: int, o: wp.vec3, inv: wp.vec3,
+               pad: wp.vec3):
+    """Inner node's fat split plane for the ray: (hi1, lo2, ia, near, far, below). hi1: end of the
+    interval of the child the origin lies in (near), lo2: start of the other's (far); ia: the
+    reciprocal along the split axis; below: the origin is below the plane (on it: ia < 0)."""
+    w0 = words[2 * node]
+    a = node_axis(w0)
+    s = splits[2 * node]
+    oa = o[a]
+    ia = inv[a]
+    ts = (s - oa) * ia
+    pa = pad[a]
+    near = node_below_child(words[2 * node + 1])
+    far = near + 1
+    below = oa < s or (oa == s and ia < 0.0)
+    if not below:
+        near = far
+        far = near - 1
+    return ts + pa, ts - pa, ia, near, far, below
+
+
+@wp.func
+def close_walk(best: Hit, steps: int, capped: int, tri_ids: wp.array(dtype=int)) -> Hit:
+    """A kd-tree / BIH walk's answer: its steps added to the cost, capped also when MAX_STEPS was
+    reached (never expected), the hit's triangle in the input numbering; a miss has t = inf."""
+    out = best
+    out.capped = wp.where(steps >= MAX_STEPS, 1, capped)
+    out.cost = best.cost + steps
+    if out.prim < 0:
+        out.t = INF
+    else:
+        out.prim = tri_ids[out.prim]
     return out
 
 
@@ -789,7 +827,6 @@ def kdtree_stack(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) ->
     best.t = tmax
     words = h.words
     splits = h.splits
-    prims = h.prims
     o = ray.o
     inv, pad = plane_recips(ray, delta)
     st_node = wp.empty(shape=STACK_SIZE, dtype=int)
@@ -803,20 +840,7 @@ def kdtree_stack(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) ->
         steps += 1
         w0 = words[2 * node]
         if not node_is_leaf(w0):
-            a = node_axis(w0)
-            s = splits[2 * node]
-            oa = o[a]
-            ia = inv[a]
-            ts = (s - oa) * ia
-            pa = pad[a]
-            hi1 = ts + pa  # end of the interval of the child the ray comes from
-            lo2 = ts - pa  # start of the other child's
-            near = node_below_child(words[2 * node + 1])
-            far = near + 1
-            below = oa < s or (oa == s and ia < 0.0)
-            if not below:
-                near = far
-                far = near - 1
+            hi1, lo2, ia, near, far, below = split_step(words, splits, node, o, inv, pad)
             if below == (ia > 0.0):  # towards the far side: near, then far
                 if lo2 > tf:
                     node = near
@@ -871,16 +895,10 @@ def kdtree_stack(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) ->
                     node = far
                     tf = t1
             continue
-        n = leaf_count(w0)
-        off = leaf_offset(words[2 * node + 1])
-        t_prev = best.t
-        for q in range(n):
-            best = test_prim(h.tris, ray, prims[off + q], tmin, best)
-            if any_hit != 0 and best.prim >= 0:
-                break
+        best, grazing = test_leaf(h, ray, w0, words[2 * node + 1], tmin, tn, best, any_hit)
         if any_hit != 0 and best.prim >= 0:
             break
-        if best.t < t_prev and best.t < tn:
+        if grazing:
             exhaustive = True  # a hit before this leaf (see above): no early end from now on
         # pop the next interval; the top one starts first, so a hit before it ends the search
         if sp == 0:
@@ -891,14 +909,7 @@ def kdtree_stack(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) ->
         node = st_node[sp]
         tn = st_tn[sp]
         tf = st_tf[sp]
-    if steps >= MAX_STEPS:
-        best.capped = 1  # the safety cap (see MAX_STEPS): never expected
-    best.cost = best.cost + steps
-    if best.prim < 0:
-        best.t = INF
-    else:
-        best.prim = h.tri_ids[best.prim]
-    return best
+    return close_walk(best, steps, 0, h.tri_ids)
 
 
 @wp.func
@@ -945,20 +956,7 @@ def kdtree_restart(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) 
         #    level (inner nodes all; the choices were valid when they were made)
         while d < tlen:
             steps += 1
-            w0 = words[2 * node]
-            a = node_axis(w0)
-            s = splits[2 * node]
-            oa = o[a]
-            ia = inv[a]
-            ts = (s - oa) * ia
-            pa = pad[a]
-            lo2 = ts - pa
-            near = node_below_child(words[2 * node + 1])
-            far = near + 1
-            below = oa < s or (oa == s and ia < 0.0)
-            if not below:
-                near = far
-                far = near - 1
+            hi1, lo2, ia, near, far, below = split_step(words, splits, node, o, inv, pad)
             pend = bool(False)
             take2 = ((trail >> wp.int64(d)) & one) != wp.int64(0)  # the later child in t order
             if below == (ia > 0.0):  # towards the far side: t order near, far (branches as below)
@@ -968,7 +966,6 @@ def kdtree_restart(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) 
                         tn = lo2
                 else:
                     node = near
-                    hi1 = ts + pa
                     if hi1 < tf:
                         tf = hi1
                     if not (lo2 > tf):
@@ -979,7 +976,6 @@ def kdtree_restart(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) 
                     tn = lo2
             else:
                 node = far
-                hi1 = ts + pa
                 if hi1 < tf:
                     tf = hi1
                 if not (lo2 > tf):
@@ -1008,20 +1004,7 @@ def kdtree_restart(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) 
             w0 = words[2 * node]
             if node_is_leaf(w0):
                 break
-            a = node_axis(w0)
-            s = splits[2 * node]
-            oa = o[a]
-            ia = inv[a]
-            ts = (s - oa) * ia
-            pa = pad[a]
-            hi1 = ts + pa
-            lo2 = ts - pa
-            near = node_below_child(words[2 * node + 1])
-            far = near + 1
-            below = oa < s or (oa == s and ia < 0.0)
-            if not below:
-                near = far
-                far = near - 1
+            hi1, lo2, ia, near, far, below = split_step(words, splits, node, o, inv, pad)
             bit = int(0)
             pend = bool(False)
             if below == (ia > 0.0):  # towards the far side: near, then far
@@ -1071,11 +1054,10 @@ def kdtree_restart(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) 
         w0 = words[2 * node]
         if not node_is_leaf(w0):
             break  # step cap reached mid-descent
-        t_prev = best.t
-        best = test_leaf(h, ray, w0, words[2 * node + 1], tmin, best, any_hit)
+        best, grazing = test_leaf(h, ray, w0, words[2 * node + 1], tmin, tn, best, any_hit)
         if any_hit != 0 and best.prim >= 0:
             break
-        if best.t < t_prev and best.t < tn:
+        if grazing:
             exhaustive = True  # as in kdtree_stack
         if deepest < 0 or (best.t < min_pend and not exhaustive):
             break
@@ -1083,14 +1065,7 @@ def kdtree_restart(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) 
         b = one << wp.int64(deepest)
         trail = (path & (b - one)) | b
         tlen = deepest + 1
-    if steps >= MAX_STEPS:
-        best.capped = 1  # the safety cap (see MAX_STEPS): never expected
-    best.cost = best.cost + steps
-    if best.prim < 0:
-        best.t = INF
-    else:
-        best.prim = h.tri_ids[best.prim]
-    return best
+    return close_walk(best, steps, 0, h.tri_ids)
 
 
 @wp.func

@@ -35,9 +35,9 @@ a kd-tree, the children overlap, so a hit in the near child does not end the sea
 
 import warp as wp
 
-from .geometry import INF, Hit, Ray, Triangles, empty_hit, ray_queries, ray_valid, test_prim
+from .geometry import INF, Hit, Ray, Triangles, empty_hit, ray_queries, test_prim
 from .bvh import longest_axis
-from .kdtree import MAX_STEPS, bin_of, box_area, close_walk, padded_interval, plane_pad, plane_recips
+from .kdtree import MAX_STEPS, bin_of, box_area, close_walk, open_walk
 
 # The traversal pushes at most one node per tree level: the builder caps the depth at this size.
 STACK_SIZE = wp.constant(64)
@@ -386,19 +386,13 @@ def bih_traverse(h: Bih, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hi
     was found in can only be a grazing one whose plane-equation t lies outside its box: from then
     on no interval is cut by t (the result stays brute force's)."""
     best = empty_hit()
-    if not ray_valid(ray):
-        return best
-    delta = plane_pad(h.mag, ray)  # the kd-tree's fat-plane pad
-    r = padded_interval(h.lo, h.hi, ray, delta, tmin, tmax)
-    tn = r[0]
-    tf = r[1]
+    tn, tf, inv, pad = open_walk(h.lo, h.hi, h.mag, ray, tmin, tmax)  # the kd-tree's fat planes
     if not (tn <= tf):
         return best
     best.t = tmax
     words = h.words
     planes = h.planes
     o = ray.o
-    inv, pad = plane_recips(ray, delta)
     st_node = wp.empty(shape=STACK_SIZE, dtype=int)
     st_tn = wp.empty(shape=STACK_SIZE, dtype=float)
     st_tf = wp.empty(shape=STACK_SIZE, dtype=float)

@@ -757,21 +757,11 @@ def plane_pad(mag: float, ray: Ray) -> float:
 
 
 @wp.func
-def ray_delta(h: KdTree, ray: Ray) -> float:
-    return plane_pad(h.mag, ray)
-
-
-@wp.func
 def padded_interval(lo: wp.vec3, hi: wp.vec3, ray: Ray, delta: float, tmin: float, tmax: float):
     """Ray interval in the box widened by delta (the slab test's rounding and the triangle test's
     perturbation near the box faces)."""
     dv = wp.vec3(delta, delta, delta)
     return ray_box(ray, lo - dv, hi + dv, tmin, tmax)
-
-
-@wp.func
-def root_interval(h: KdTree, ray: Ray, delta: float, tmin: float, tmax: float):
-    return padded_interval(h.lo, h.hi, ray, delta, tmin, tmax)
 
 
 @wp.func
@@ -800,6 +790,25 @@ def plane_recips(ray: Ray, delta: float):
 
 
 @wp.func
+def open_walk(lo: wp.vec3, hi: wp.vec3, mag: float, ray: Ray, tmin: float, tmax: float):
+    """Start of a fat-plane walk (kd-tree, BIH) over the root box lo..hi: (tn, tf, inv, pad), the
+    box's padded interval (empty, not tn <= tf, for an invalid ray or a miss) and plane_recips'
+    reciprocals and per-axis pads."""
+    tn = float(INF)
+    tf = float(-INF)
+    inv = ray.inv_d
+    pad = wp.vec3(0.0, 0.0, 0.0)
+    if ray_valid(ray):
+        delta = plane_pad(mag, ray)
+        r = padded_interval(lo, hi, ray, delta, tmin, tmax)
+        if r[0] <= r[1]:
+            tn = r[0]
+            tf = r[1]
+            inv, pad = plane_recips(ray, delta)
+    return tn, tf, inv, pad
+
+
+@wp.func
 def kdtree_stack(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
     """Near/far traversal with a fixed stack (pbrt) over fat planes (see the module docstring).
     The child the ray comes from gets [t_near, ts + pad], the other [ts - pad, t_far]; an empty
@@ -816,19 +825,13 @@ def kdtree_stack(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) ->
     origin / reciprocal are hoisted out of the loop (one copy per ray). NaN in a pad comparison
     (only inf - inf) visits both children."""
     best = empty_hit()
-    if not ray_valid(ray):
-        return best
-    delta = ray_delta(h, ray)
-    r = root_interval(h, ray, delta, tmin, tmax)
-    tn = r[0]
-    tf = r[1]
+    tn, tf, inv, pad = open_walk(h.lo, h.hi, h.mag, ray, tmin, tmax)
     if not (tn <= tf):
         return best
     best.t = tmax
     words = h.words
     splits = h.splits
     o = ray.o
-    inv, pad = plane_recips(ray, delta)
     st_node = wp.empty(shape=STACK_SIZE, dtype=int)
     st_tn = wp.empty(shape=STACK_SIZE, dtype=float)
     st_tf = wp.empty(shape=STACK_SIZE, dtype=float)
@@ -925,21 +928,15 @@ def kdtree_restart(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) 
     grazing hit before its leaf, as in kdtree_stack). Each descent follows the trail first (no
     emptiness tests), then chooses freely."""
     best = empty_hit()
-    if not ray_valid(ray):
-        return best
-    delta = ray_delta(h, ray)
-    r = root_interval(h, ray, delta, tmin, tmax)
-    if not (r[0] <= r[1]):
+    rtn, rtf, inv, pad = open_walk(h.lo, h.hi, h.mag, ray, tmin, tmax)  # the restart node's interval
+    if not (rtn <= rtf):
         return best
     best.t = tmax
     words = h.words
     splits = h.splits
     o = ray.o
-    inv, pad = plane_recips(ray, delta)
     one = wp.int64(1)
-    rnode = int(0)  # restart node and its interval
-    rtn = r[0]
-    rtf = r[1]
+    rnode = int(0)  # restart node
     trail = wp.int64(0)  # bit i: take the later child i levels below rnode (for i < tlen)
     tlen = int(0)
     steps = int(0)  # nodes visited (the cost)

@@ -58,7 +58,7 @@ def test_every_triangle_in_one_leaf_inside_its_clip_box(name, split):
     leaves = a.leaves()
     ids = np.concatenate([p for _, _, p in leaves])
     assert np.array_equal(np.sort(ids), np.arange(n)), "each triangle exactly once"
-    assert a.stats["references"] == n and a.stats["references_per_triangle"] == 1.0
+    assert a.stats["references"] == n and a.stats["refs_per_triangle"] == 1.0
     assert a.stats["nodes"] == 2 * a.stats["leaves"] - 1 and all(len(p) > 0 for _, _, p in leaves)
     tlo, thi = tri_boxes(s)
     for lo, hi, p in leaves:

@@ -112,7 +112,7 @@ def test_every_overlapping_triangle_is_referenced(soup, which, clip):
     # the leaves tile the root box
     assert vol == pytest.approx(np.prod(hi0.astype(np.float64) - lo0), rel=1e-4)
     assert refs == accel.stats["references"]
-    assert accel.stats["duplication"] == pytest.approx(refs / soup.num_triangles)
+    assert accel.stats["refs_per_triangle"] == pytest.approx(refs / soup.num_triangles)
     assert accel.stats["depth"] <= accel.stats["max_depth"] <= K.STACK_SIZE
 
 

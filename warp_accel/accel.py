@@ -296,6 +296,16 @@ def hit_arrays(out):
     return hits
 
 
+def leaf_stats(counts: np.ndarray, n_triangles: int) -> dict:
+    """The leaf statistics of every tree (kd-tree, octree, BIH), one definition; counts: triangles
+    per leaf. references: their sum; max/avg over the non-empty leaves."""
+    full = counts[counts > 0]
+    refs = int(counts.sum())
+    return dict(leaves=int(counts.size), empty_leaves=int(counts.size - full.size), references=refs,
+                refs_per_triangle=refs / max(n_triangles, 1), max_leaf_refs=int(full.max()) if full.size else 0,
+                avg_leaf_refs=float(full.mean()) if full.size else 0.0)
+
+
 def new_bad_ray_record(device):
     """The 4-int record of a trace kernel: invalid rays, the first one's index (starts at int32 max),
     its code; rays whose traversal reached a step cap (geometry.record_bad_ray)."""

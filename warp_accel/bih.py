@@ -9,7 +9,7 @@ import warp as wp
 from .kernels import bih as K
 from .kernels import kdtree as KD
 
-from .accel import Accel, register
+from .accel import Accel, leaf_stats, register
 from .params import Param, check_budget
 
 NODE_BYTES = 12
@@ -263,18 +263,12 @@ class BihAccel(Accel):
         self.arrays["tri_ids"] = order
 
         w = nodes.numpy().reshape(-1, 3)
-        leaf = (w[:, 0] & 3) == 3
-        counts = w[leaf, 1]
         self.stats.update(
             nodes=int(node_total),
-            leaves=int(leaf.sum()),
             depth=int(depth),
             max_depth=int(max_depth),
-            references=int(leaf_total),
-            references_per_triangle=float(leaf_total) / max(n, 1),
+            **leaf_stats(w[(w[:, 0] & 3) == 3, 1], n),
             node_bytes=NODE_BYTES,
-            max_leaf_refs=int(counts.max()) if counts.size else 0,
-            avg_leaf_refs=float(counts.mean()) if counts.size else 0.0,
             cost_ratio=float(p("cost_ratio")),
             max_leaf_size=int(p("max_leaf_size")),
             split=p("split"),

@@ -7,7 +7,7 @@ import warp as wp
 
 from .kernels import kdtree as K
 
-from .accel import Accel, register
+from .accel import Accel, leaf_stats, register
 from .params import Param, check_budget
 
 TRAVERSALS = {"stack": 0, "restart": 1}
@@ -355,18 +355,11 @@ class KdTreeAccel(Accel):
         self.arrays["tri_ids"] = tri_ids
 
         w = all_words.numpy().reshape(-1, 2)
-        leaf = (w[:, 0] & 3) == 3
-        counts = w[leaf, 0] >> 2
         self.stats.update(
             nodes=int(node_total),
-            leaves=int(leaf.sum()),
-            empty_leaves=int((counts == 0).sum()),
             depth=int(depth),
             max_depth=int(max_depth),
-            references=int(leaf_total),
-            duplication=float(leaf_total) / n,
-            max_leaf_refs=int(counts.max()) if counts.size else 0,
-            avg_leaf_refs=float(counts[counts > 0].mean()) if (counts > 0).any() else 0.0,
+            **leaf_stats(w[(w[:, 0] & 3) == 3, 0] >> 2, n),
             stopped_by=stopped_by,
             traversal=p("traversal"),
         )

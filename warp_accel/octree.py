@@ -9,7 +9,7 @@ import warp as wp
 from .kernels import grid as G
 from .kernels import octree as K
 
-from .accel import Accel, register
+from .accel import Accel, leaf_stats, register
 from .grid_common import checked_scan, grid_setup
 from .params import BudgetError, Param, check_budget
 
@@ -263,19 +263,13 @@ class OctreeAccel(Accel):
         self.arrays["sizes"] = sizes
 
         w = all_words.numpy().reshape(-1, 2)
-        leaf = (w[:, 0] & 3) == 1
-        counts_np = w[leaf, 0] >> 2
         self.stats.update(
             nodes=int(node_total),
-            leaves=int(leaf.sum()),
             depth=int(depth),
             max_depth=int(max_depth),
             leaf_size=int(leaf_size),
             traversal_cost=tc,
-            references=int(leaf_total),
-            refs_per_triangle=float(leaf_total) / max(n, 1),
-            max_leaf_refs=int(counts_np.max()) if counts_np.size else 0,
-            avg_leaf_refs=float(counts_np.mean()) if counts_np.size else 0.0,
+            **leaf_stats(w[(w[:, 0] & 3) == 1, 0] >> 2, n),
             root_lo=tuple(float(x) for x in lo),
             root_edge=float(edge),
             stopped_by=stopped_by,

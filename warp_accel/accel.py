@@ -296,12 +296,13 @@ def hit_arrays(out):
     return hits
 
 
-def leaf_stats(counts: np.ndarray, n_triangles: int) -> dict:
-    """The leaf statistics of every tree (kd-tree, octree, BIH), one definition; counts: triangles
-    per leaf. references: their sum; max/avg over the non-empty leaves."""
-    full = counts[counts > 0]
-    refs = int(counts.sum())
-    return dict(leaves=int(counts.size), empty_leaves=int(counts.size - full.size), references=refs,
+def tree_stats(leaf_counts: np.ndarray, n_triangles: int, nodes: int, depth: int, max_depth: int) -> dict:
+    """The tree statistics of the kd-tree, octree and BIH, one definition; leaf_counts: triangles per
+    leaf. references: their sum; max/avg over the non-empty leaves."""
+    full = leaf_counts[leaf_counts > 0]
+    refs = int(leaf_counts.sum())
+    return dict(nodes=int(nodes), depth=int(depth), max_depth=int(max_depth), leaves=int(leaf_counts.size),
+                empty_leaves=int(leaf_counts.size - full.size), references=refs,
                 refs_per_triangle=refs / max(n_triangles, 1), max_leaf_refs=int(full.max()) if full.size else 0,
                 avg_leaf_refs=float(full.mean()) if full.size else 0.0)
 

@@ -9,7 +9,7 @@ import warp as wp
 from .kernels import bih as K
 from .kernels import kdtree as KD
 
-from .accel import Accel, leaf_stats, register
+from .accel import Accel, register, tree_stats
 from .params import Param, check_budget
 
 NODE_BYTES = 12
@@ -264,10 +264,7 @@ class BihAccel(Accel):
 
         w = nodes.numpy().reshape(-1, 3)
         self.stats.update(
-            nodes=int(node_total),
-            depth=int(depth),
-            max_depth=int(max_depth),
-            **leaf_stats(w[(w[:, 0] & 3) == 3, 1], n),
+            **tree_stats(w[(w[:, 0] & 3) == 3, 1], n, node_total, depth, max_depth),
             node_bytes=NODE_BYTES,
             cost_ratio=float(p("cost_ratio")),
             max_leaf_size=int(p("max_leaf_size")),

@@ -7,7 +7,7 @@ import warp as wp
 
 from .kernels import kdtree as K
 
-from .accel import Accel, leaf_stats, register
+from .accel import Accel, register, tree_stats
 from .params import Param, check_budget
 
 TRAVERSALS = {"stack": 0, "restart": 1}
@@ -356,10 +356,7 @@ class KdTreeAccel(Accel):
 
         w = all_words.numpy().reshape(-1, 2)
         self.stats.update(
-            nodes=int(node_total),
-            depth=int(depth),
-            max_depth=int(max_depth),
-            **leaf_stats(w[(w[:, 0] & 3) == 3, 0] >> 2, n),
+            **tree_stats(w[(w[:, 0] & 3) == 3, 0] >> 2, n, node_total, depth, max_depth),
             stopped_by=stopped_by,
             traversal=p("traversal"),
         )

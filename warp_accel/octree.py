@@ -9,7 +9,7 @@ import warp as wp
 from .kernels import grid as G
 from .kernels import octree as K
 
-from .accel import Accel, leaf_stats, register
+from .accel import Accel, register, tree_stats
 from .grid_common import checked_scan, grid_setup
 from .params import BudgetError, Param, check_budget
 
@@ -264,12 +264,9 @@ class OctreeAccel(Accel):
 
         w = all_words.numpy().reshape(-1, 2)
         self.stats.update(
-            nodes=int(node_total),
-            depth=int(depth),
-            max_depth=int(max_depth),
+            **tree_stats(w[(w[:, 0] & 3) == 1, 0] >> 2, n, node_total, depth, max_depth),
             leaf_size=int(leaf_size),
             traversal_cost=tc,
-            **leaf_stats(w[(w[:, 0] & 3) == 1, 0] >> 2, n),
             root_lo=tuple(float(x) for x in lo),
             root_edge=float(edge),
             stopped_by=stopped_by,

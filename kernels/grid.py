@@ -630,6 +630,13 @@ def all_triangles(tris: Triangles, ray: Ray, tmin: float, tmax: float, any_hit: 
     return best
 
 
+@wp.func(inline=True)
+def walk_start(tmax: float):
+    """A grid walk's best hit before any: (best_t, best_u, best_v, best_p) = (tmax: the search bound
+    that each hit shortens, 0, 0, no triangle)."""
+    return tmax, float(0.0), float(0.0), int(-1)
+
+
 @wp.func
 def walk_result(best_t: float, best_u: float, best_v: float, best_p: int, cost: int, tests: int, capped: int) -> Hit:
     """A grid walk's answer: its best hit (a miss while best_p < 0), counters, and whether a loop guard

@@ -20,7 +20,7 @@ unique cells (head flags -> scan: M) -> slot of each cell -> sort cells by slot 
 import warp as wp
 
 from .geometry import Hit, Ray, Triangles, ray_queries
-from .grid import fat_walk_next, grid_walk_open, refs_hit, walk_result
+from .grid import fat_walk_next, grid_walk_open, refs_hit, walk_result, walk_start
 
 wp.set_module_options({"enable_backward": False})
 
@@ -205,10 +205,7 @@ def hashed_grid_query(g: HashedGrid, ray: Ray, tmin: float, tmax: float, any_hit
     if not walking:
         return early
 
-    best_t = tmax
-    best_p = int(-1)
-    best_u = float(0.0)
-    best_v = float(0.0)
+    best_t, best_u, best_v, best_p = walk_start(tmax)
     cost = int(0)
     tests = int(0)
     capped = int(0)

@@ -19,7 +19,7 @@ from .geometry import (INF, Hit, Ray, Triangles, empty_hit, grid_box, grid_plane
                        ray_queries, ray_valid, triangle_box_overlap)
 from .grid import (FatAxis, all_triangles, cleary_resolution, fat_block_next, fat_drop_rears, fat_enter, fat_front_time,
                    fat_hold, fat_next_event, fat_radius, fat_rear_time, fat_unpend, fat_walk_start, sweep_too_wide,
-                   refs_hit, tri_bounds, tri_cells, walk_result)
+                   refs_hit, tri_bounds, tri_cells, walk_result, walk_start)
 
 
 @wp.struct
@@ -1049,10 +1049,7 @@ def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float
     rgy = rho * gv[1]
     rgz = rho * gv[2]
 
-    best_t = tmax  # search bound; a hit shortens it
-    best_p = int(-1)
-    best_u = float(0.0)
-    best_v = float(0.0)
+    best_t, best_u, best_v, best_p = walk_start(tmax)
     cost = int(0)
     tests = int(0)
     tris = grid.tris

@@ -12,7 +12,7 @@ import warp as wp
 from .geometry import (Hit, Ray, Triangles, empty_hit, grid_box, grid_plane, ray_box, ray_queries,
                        ray_valid, triangle_box_overlap)
 from .grid import (all_triangles, cleary_resolution, fat_radius, fat_walk_next, fat_walk_start, sweep_too_wide,
-                   refs_hit, tri_cells, walk_result)
+                   refs_hit, tri_cells, walk_result, walk_start)
 
 LEAF_MAX_RES = wp.constant(255)
 SINGLE_LEAF = wp.constant(1 | (1 << 8) | (1 << 16))  # packed 1x1x1
@@ -223,10 +223,7 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
         return all_triangles(h.tris, ray, tmin, tmax, any_hit)
     w = fat_walk_start(org, cs, ics, h.dims, ray, rho, span[0], wp.vec3i(1, dx, dx * dy), dx + dy + dz + 3)
 
-    best_t = tmax  # search bound; a hit shortens it
-    best_p = int(-1)
-    best_u = float(0.0)
-    best_v = float(0.0)
+    best_t, best_u, best_v, best_p = walk_start(tmax)
     cost = int(0)
     tests = int(0)
     tris = h.tris

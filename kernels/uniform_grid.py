@@ -16,7 +16,7 @@ import warp as wp
 
 from .geometry import INF, Hit, Ray, Triangles, intersect_triangle, ray_queries
 from .distance_field import jump_time, walk_next_or_jump
-from .grid import MAILBOX_MASK, fat_walk_next, grid_walk_open, mailbox_vec, walk_result
+from .grid import MAILBOX_MASK, fat_walk_next, grid_walk_open, mailbox_vec, walk_result, walk_start
 
 
 
@@ -66,10 +66,7 @@ def make_uniform_grid_query(distance_field: bool):
         if not walking:
             return early
 
-        best_t = tmax
-        best_p = int(-1)
-        best_u = float(0.0)
-        best_v = float(0.0)
+        best_t, best_u, best_v, best_p = walk_start(tmax)
         cost = int(0)
         tests = int(0)
         use_mb = g.mailbox

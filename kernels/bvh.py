@@ -20,6 +20,8 @@ keeps the binary nodes only when a binary traversal is selected, the wide nodes 
 "wide4" is (BvhAccel.keeps_binary / keeps_wide); a query on a build without its tree returns
 misses."""
 
+from typing import Any
+
 import warp as wp
 
 from .geometry import (BOX_SLACK_REL, INF, SLAB_PAD, Hit, Ray, Triangles, box_abs_max, clip_slab, empty_hit, make_ray,
@@ -1970,11 +1972,35 @@ def prefetch_child(h: BvhHandle, ref: int):
 
 
 @wp.func
-def order2(ka: float, ra: int, kb: float, rb: int):
+def order2(ka: Any, ra: int, kb: Any, rb: int):
     """Compare-exchange for a descending sort: (larger key, its ref, smaller key, its ref), by
-    selects rather than branches (the order of box entries is not predictable)."""
+    selects rather than branches (the order of box entries is not predictable). Keys: float32
+    entry t (traversals) or float64 distance (point queries)."""
     c = ka < kb
     return wp.where(c, kb, ka), wp.where(c, rb, ra), wp.where(c, ka, kb), wp.where(c, ra, rb)
+
+
+@wp.func(inline=True)
+def sort4_desc(k0: Any, r0: int, k1: Any, r1: int, k2: Any, r2: int, k3: Any, r3: int):
+    """Four (key, ref) pairs by descending key (a 5-exchange network): (a0, r0, ..., a3, r3) with
+    a0 >= a1 >= a2 >= a3. Callers key the lanes to skip -inf, so those sort last."""
+    a0, s0, a1, s1 = order2(k0, r0, k1, r1)
+    a2, s2, a3, s3 = order2(k2, r2, k3, r3)
+    a0, s0, a2, s2 = order2(a0, s0, a2, s2)
+    a1, s1, a3, s3 = order2(a1, s1, a3, s3)
+    a1, s1, a2, s2 = order2(a1, s1, a2, s2)
+    return a0, s0, a1, s1, a2, s2, a3, s3
+
+
+@wp.func(inline=True)
+def two_hit_lanes(h0: bool, h1: bool, h2: bool, h3: bool, keys: Any, refs: wp.vec4i):
+    """With exactly two of the four lanes hit: (first hit lane's ref, its key, last one's ref, its
+    key); the first is one of lanes 0..2, the last one of 1..3."""
+    ra = wp.where(h0, refs[0], wp.where(h1, refs[1], refs[2]))
+    ka = wp.where(h0, keys[0], wp.where(h1, keys[1], keys[2]))
+    rb = wp.where(h3, refs[3], wp.where(h2, refs[2], refs[1]))
+    kb = wp.where(h3, keys[3], wp.where(h2, keys[2], keys[1]))
+    return ra, ka, rb, kb
 
 
 @wp.func
@@ -2031,11 +2057,7 @@ def traverse_wide4(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: in
                 cur = wp.where(h0, node.ref[0], wp.where(h1, node.ref[1], wp.where(h2, node.ref[2], node.ref[3])))
                 continue
             if nh == 2:
-                # the first hit lane is one of 0..2, the last one of 1..3
-                ra = wp.where(h0, node.ref[0], wp.where(h1, node.ref[1], node.ref[2]))
-                ta = wp.where(h0, t0[0], wp.where(h1, t0[1], t0[2]))
-                rb = wp.where(h3, node.ref[3], wp.where(h2, node.ref[2], node.ref[1]))
-                tb = wp.where(h3, t0[3], wp.where(h2, t0[2], t0[1]))
+                ra, ta, rb, tb = two_hit_lanes(h0, h1, h2, h3, t0, node.ref)
                 near_a = ta <= tb
                 st_r[sp] = wp.where(near_a, rb, ra)
                 st_t[sp] = wp.where(near_a, tb, ta)
@@ -2043,13 +2065,9 @@ def traverse_wide4(h: BvhHandle, ray: Ray, tmin: float, tmax: float, any_hit: in
                 cur = wp.where(near_a, ra, rb)
                 continue
             if nh > 2:
-                a0, r0, a1, r1 = order2(wp.where(h0, t0[0], ninf), node.ref[0], wp.where(h1, t0[1], ninf),
-                                        node.ref[1])
-                a2, r2, a3, r3 = order2(wp.where(h2, t0[2], ninf), node.ref[2], wp.where(h3, t0[3], ninf),
-                                        node.ref[3])
-                a0, r0, a2, r2 = order2(a0, r0, a2, r2)
-                a1, r1, a3, r3 = order2(a1, r1, a3, r3)
-                a1, r1, a2, r2 = order2(a1, r1, a2, r2)
+                a0, r0, a1, r1, a2, r2, a3, r3 = sort4_desc(
+                    wp.where(h0, t0[0], ninf), node.ref[0], wp.where(h1, t0[1], ninf), node.ref[1],
+                    wp.where(h2, t0[2], ninf), node.ref[2], wp.where(h3, t0[3], ninf), node.ref[3])
                 # descending: a0 >= a1 >= a2 >= a3, the nearest hit at nh - 1 (2 or 3)
                 st_r[sp] = r0
                 st_t[sp] = a0

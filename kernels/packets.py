@@ -27,7 +27,7 @@ structs in Warp); Ray records are rebuilt from them in one place (packet_ray).""
 
 import warp as wp
 
-from .bvh import WIDE_STACK_SIZE, BvhHandle, Bvh4Node, WStackI, bvh_ray, finish, order2, ray_box4
+from .bvh import WIDE_STACK_SIZE, BvhHandle, Bvh4Node, WStackI, bvh_ray, finish, ray_box4, sort4_desc
 from .geometry import (INF, SLAB_PAD, Hit, HitArrays, Ray, RayBatch, direction_scale, empty_hit, ray_box,
                        ray_interval, ray_valid, record_bad_ray, store_hit, test_prim)
 
@@ -324,13 +324,9 @@ def trace_packets_kernel(
                     nxt = 1
             else:
                 # hit lanes near to far by their first ray's entry t (missed lanes keyed -inf sort last)
-                a0, k0, a1, k1 = order2(wp.where(lane_first[0] >= 0, lane_t[0], ninf), 0,
-                                        wp.where(lane_first[1] >= 0, lane_t[1], ninf), 1)
-                a2, k2, a3, k3 = order2(wp.where(lane_first[2] >= 0, lane_t[2], ninf), 2,
-                                        wp.where(lane_first[3] >= 0, lane_t[3], ninf), 3)
-                a0, k0, a2, k2 = order2(a0, k0, a2, k2)
-                a1, k1, a3, k3 = order2(a1, k1, a3, k3)
-                a1, k1, a2, k2 = order2(a1, k1, a2, k2)
+                a0, k0, a1, k1, a2, k2, a3, k3 = sort4_desc(
+                    wp.where(lane_first[0] >= 0, lane_t[0], ninf), 0, wp.where(lane_first[1] >= 0, lane_t[1], ninf), 1,
+                    wp.where(lane_first[2] >= 0, lane_t[2], ninf), 2, wp.where(lane_first[3] >= 0, lane_t[3], ninf), 3)
                 order = wp.vec4i(k0, k1, k2, k3)
                 nh = int(0)
                 for k in range(4):

@@ -26,7 +26,8 @@ of their raw parities does, half or more counting as inside."""
 
 import warp as wp
 
-from .bvh import BvhHandle, Bvh4Node, StackI, WStackI, bvh_ray, node_skip, prefetch_child, ray_box4
+from .bvh import (BvhHandle, Bvh4Node, StackI, WStackI, bvh_ray, node_skip, prefetch_child, ray_box4, sort4_desc,
+                  two_hit_lanes)
 from .geometry import (INF, Ray, Triangles, direction_scale, intersect_triangle, ray_box, ray_valid,
                        watertight_edges)
 
@@ -192,13 +193,6 @@ def box_lower4(node: Bvh4Node, p: wp.vec3) -> wp.vec4d:
     return out
 
 
-@wp.func
-def order2d(ka: wp.float64, ra: int, kb: wp.float64, rb: int):
-    """Compare-exchange, descending by key (as kernels/bvh.py order2, float64 keys)."""
-    c = ka < kb
-    return wp.where(c, kb, ka), wp.where(c, rb, ra), wp.where(c, ka, kb), wp.where(c, ra, rb)
-
-
 @wp.struct
 class PointBest:
     d2: wp.float64  # the best squared distance; before the first find, max_dist^2 padded (see start_best)
@@ -298,10 +292,7 @@ def bvh_closest_point_wide4(h: BvhHandle, p: wp.vec3, max_dist: float) -> PointH
                 cur = wp.where(h0, node.ref[0], wp.where(h1, node.ref[1], wp.where(h2, node.ref[2], node.ref[3])))
                 continue
             if nh == 2:
-                ra = wp.where(h0, node.ref[0], wp.where(h1, node.ref[1], node.ref[2]))
-                ka = wp.where(h0, dd[0], wp.where(h1, dd[1], dd[2]))
-                rb = wp.where(h3, node.ref[3], wp.where(h2, node.ref[2], node.ref[1]))
-                kb = wp.where(h3, dd[3], wp.where(h2, dd[2], dd[1]))
+                ra, ka, rb, kb = two_hit_lanes(h0, h1, h2, h3, dd, node.ref)
                 near_a = ka <= kb
                 st_r[sp] = wp.where(near_a, rb, ra)
                 st_d[sp] = wp.where(near_a, kb, ka)
@@ -309,13 +300,9 @@ def bvh_closest_point_wide4(h: BvhHandle, p: wp.vec3, max_dist: float) -> PointH
                 cur = wp.where(near_a, ra, rb)
                 continue
             if nh > 2:
-                a0, r0, a1, r1 = order2d(wp.where(h0, dd[0], ninf), node.ref[0], wp.where(h1, dd[1], ninf),
-                                         node.ref[1])
-                a2, r2, a3, r3 = order2d(wp.where(h2, dd[2], ninf), node.ref[2], wp.where(h3, dd[3], ninf),
-                                         node.ref[3])
-                a0, r0, a2, r2 = order2d(a0, r0, a2, r2)
-                a1, r1, a3, r3 = order2d(a1, r1, a3, r3)
-                a1, r1, a2, r2 = order2d(a1, r1, a2, r2)
+                a0, r0, a1, r1, a2, r2, a3, r3 = sort4_desc(
+                    wp.where(h0, dd[0], ninf), node.ref[0], wp.where(h1, dd[1], ninf), node.ref[1],
+                    wp.where(h2, dd[2], ninf), node.ref[2], wp.where(h3, dd[3], ninf), node.ref[3])
                 # descending: the farthest pushed first, the nearest (index nh - 1) visited next
                 st_r[sp] = r0
                 st_d[sp] = a0

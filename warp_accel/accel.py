@@ -307,6 +307,16 @@ def tree_stats(leaf_counts: np.ndarray, n_triangles: int, nodes: int, depth: int
                 avg_leaf_refs=float(full.mean()) if full.size else 0.0)
 
 
+def concat_into(dst: wp.array, parts, scale: int = 1):
+    """Copies parts, a list of (array, count), back to back into dst (a tree's per-level arrays into
+    its final one); scale: dst elements per counted item (e.g. 2 words per node)."""
+    off = 0
+    for a, c in parts:
+        if c:
+            wp.copy(dst, a, dest_offset=scale * off, count=scale * c)
+        off += c
+
+
 def new_bad_ray_record(device):
     """The 4-int record of a trace kernel: invalid rays, the first one's index (starts at int32 max),
     its code; rays whose traversal reached a step cap (geometry.record_bad_ray)."""

@@ -7,7 +7,7 @@ import warp as wp
 
 from .kernels import kdtree as K
 
-from .accel import Accel, register, tree_stats
+from .accel import Accel, concat_into, register, tree_stats
 from .params import Param, check_budget
 
 TRAVERSALS = {"stack": 0, "restart": 1}
@@ -298,15 +298,8 @@ class KdTreeAccel(Accel):
         prims = wp.empty(max(leaf_total, 1), dtype=int, device=dev)
 
         def assemble():
-            off = 0
-            for w in level_words:
-                wp.copy(all_words, w, dest_offset=off, count=w.shape[0])
-                off += w.shape[0]
-            off = 0
-            for a, c in level_prims:
-                if c:
-                    wp.copy(prims, a, dest_offset=off, count=c)
-                off += c
+            concat_into(all_words, [(w, w.shape[0]) for w in level_words])
+            concat_into(prims, level_prims)
 
         timed("assemble", assemble)
 

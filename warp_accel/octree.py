@@ -9,7 +9,7 @@ import warp as wp
 from .kernels import grid as G
 from .kernels import octree as K
 
-from .accel import Accel, register, tree_stats
+from .accel import Accel, concat_into, register, tree_stats
 from .grid_common import checked_scan, grid_setup
 from .params import BudgetError, Param, check_budget
 
@@ -230,17 +230,9 @@ class OctreeAccel(Accel):
         prims = wp.empty(max(leaf_total, 1), dtype=int, device=dev)
 
         def assemble():
-            off = 0
-            for w, p in zip(level_words, level_parents):
-                k = w.shape[0] // 2
-                wp.copy(all_words, w, dest_offset=2 * off, count=2 * k)
-                wp.copy(all_parents, p, dest_offset=off, count=k)
-                off += k
-            off = 0
-            for a, c in level_prims:
-                if c:
-                    wp.copy(prims, a, dest_offset=off, count=c)
-                off += c
+            concat_into(all_words, [(w, w.shape[0] // 2) for w in level_words], scale=2)  # 2 words a node
+            concat_into(all_parents, [(p, w.shape[0] // 2) for w, p in zip(level_words, level_parents)])
+            concat_into(prims, level_prims)
 
         timed("assemble", assemble)
         del level_words, level_parents, level_prims

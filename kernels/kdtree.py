@@ -175,6 +175,12 @@ def init_root(refs: wp.array(dtype=int), ref_node: wp.array(dtype=int)):
 
 
 @wp.func
+def clamp_box(lo: wp.vec3, hi: wp.vec3, blo: wp.vec3, bhi: wp.vec3):
+    """Box lo..hi with each corner clamped into blo..bhi, per axis."""
+    return wp.min(wp.max(lo, blo), bhi), wp.min(wp.max(hi, blo), bhi)
+
+
+@wp.func
 def clipped_bounds(a: wp.vec3, b: wp.vec3, c: wp.vec3, blo: wp.vec3, bhi: wp.vec3):
     """Bounds of the triangle clipped to the box (Sutherland-Hodgman over the 6 planes; "perfect
     splits"), widened by a rounding slack so that they never under-cover the true part. A
@@ -224,9 +230,7 @@ def clipped_bounds(a: wp.vec3, b: wp.vec3, c: wp.vec3, blo: wp.vec3, bhi: wp.vec
         slack = (bhi - blo) * 1.0e-6 + mag * 1.0e-6
         tl = tl - slack
         th = th + slack
-    lo = wp.vec3(wp.clamp(tl[0], blo[0], bhi[0]), wp.clamp(tl[1], blo[1], bhi[1]), wp.clamp(tl[2], blo[2], bhi[2]))
-    hi = wp.vec3(wp.clamp(th[0], blo[0], bhi[0]), wp.clamp(th[1], blo[1], bhi[1]), wp.clamp(th[2], blo[2], bhi[2]))
-    return lo, hi
+    return clamp_box(tl, th, blo, bhi)
 
 
 @wp.kernel
@@ -261,8 +265,7 @@ def ref_bounds(
         lo, hi = clipped_bounds(a, b, c, blo, bhi)
     else:
         # clamp (not intersect): a triangle kept by the overlap test's slack still gets a valid box
-        lo = wp.vec3(wp.clamp(tl[0], blo[0], bhi[0]), wp.clamp(tl[1], blo[1], bhi[1]), wp.clamp(tl[2], blo[2], bhi[2]))
-        hi = wp.vec3(wp.clamp(th[0], blo[0], bhi[0]), wp.clamp(th[1], blo[1], bhi[1]), wp.clamp(th[2], blo[2], bhi[2]))
+        lo, hi = clamp_box(tl, th, blo, bhi)
     ref_lo[j] = lo
     ref_hi[j] = hi
     wp.atomic_min(tight_lo, i, lo)

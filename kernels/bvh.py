@@ -833,12 +833,13 @@ def partition_binned(lb: int, nbins: int, max_leaf: int, cost_ratio: float, n_st
                      slo: wp.array(dtype=wp.vec3), shi: wp.array(dtype=wp.vec3), out: wp.array(dtype=int),
                      out_lo: wp.array(dtype=wp.vec3), out_hi: wp.array(dtype=wp.vec3), e_cost: wp.array(dtype=float),
                      e_axis: wp.array(dtype=int), e_nleft: wp.array(dtype=int), e_bin: wp.array(dtype=int),
-                     e_box: wp.array(dtype=wp.vec3)):
+                     e_box: wp.array(dtype=wp.vec3), first: int, stride: int):
     """Thread per node, one list (binned_sah on one slice): the stable partition into out, and in
     the same pass over the primitives the binning of both children (their conservative centroid
     bounds are known from emit_children), so the next level needs no separate evaluation pass.
-    The children's evaluations go to the next level's slots 2 * child_off + j."""
-    k = wp.tid()
+    The children's evaluations go to the next level's slots 2 * child_off + j. Nodes first,
+    first + stride, ... of the level (one launch per host thread: the nodes write disjoint ranges)."""
+    k = first + wp.tid() * stride
     rule = s_rule[k]
     if rule == RULE_LEAF:
         return

@@ -13,6 +13,7 @@ import warp as wp
 from .kernels import bvh as K
 from .kernels import kdtree as KD  # its Morton codes order the PLOC leaves
 
+from . import parallel
 from .accel import Accel, register
 from .params import Param, check_budget
 
@@ -245,17 +246,34 @@ class BvhAccel(Accel):
         # arguments that change (packing ~25 arguments per launch dominated small scenes)
         recorded = {}
 
+        def replay_untimed(kernel, dim, args, vary, key):
+            cmd = recorded.get(key)
+            if cmd is None:
+                cmd = wp.launch(kernel, dim, args, device=dev, record_cmd=True)
+                recorded[key] = cmd
+            else:
+                for i in vary:
+                    cmd.set_param_at_index(i, args[i])
+                cmd.set_dim(dim)
+            cmd.launch()
+
         def replay(name, kernel, dim, args, vary, parity=0):
             with self.timed_pass(name):
-                cmd = recorded.get((kernel, parity))
-                if cmd is None:
-                    cmd = wp.launch(kernel, dim, args, device=dev, record_cmd=True)
-                    recorded[(kernel, parity)] = cmd
-                else:
-                    for i in vary:
-                        cmd.set_param_at_index(i, args[i])
-                    cmd.set_dim(dim)
-                cmd.launch()
+                replay_untimed(kernel, dim, args, vary, (kernel, parity))
+
+        # the per-node partition over the host threads (interleaved nodes: the top levels' few large
+        # nodes spread over the threads); one recorded command per thread slot
+        part_threads = parallel.default_threads() if dev.is_cpu else 1
+
+        def replay_nodes(name, kernel, m, args, vary, parity):
+            nargs = len(args)
+
+            def part(first, stride, count):
+                replay_untimed(kernel, count, args + [first, stride], tuple(vary) + (nargs, nargs + 1),
+                               (kernel, parity, first, stride))
+
+            with self.timed_pass(name):
+                parallel.run_interleaved(part, m, part_threads, min_per_thread=1)
 
         max_nodes = max(1, 2 * n - 1)
         verts = self.scene.tri_verts_array(dev)
@@ -372,11 +390,11 @@ class BvhAccel(Accel):
                                                            A["n_clo"], A["n_chi"], s_rule, s_axis, s_nleft, s_bin,
                                                            lists, slo, shi, side])
                 if fused:
-                    replay("partition", K.partition_binned, m, [lb, nbins, max_leaf, ratio, A["n_start"], A["n_count"],
-                                                                A["n_child"], A["n_lo"], A["n_hi"], A["n_clo"],
-                                                                A["n_chi"], s_rule, s_axis, s_nleft, s_bin, child_off,
-                                                                lists, slo, shi, other, other_lo, other_hi] + E,
-                           (0,), parity=level % 2)
+                    replay_nodes("partition", K.partition_binned, m, [lb, nbins, max_leaf, ratio, A["n_start"],
+                                                                      A["n_count"], A["n_child"], A["n_lo"], A["n_hi"],
+                                                                      A["n_clo"], A["n_chi"], s_rule, s_axis, s_nleft,
+                                                                      s_bin, child_off, lists, slo, shi, other, other_lo,
+                                                                      other_hi] + E, (0,), level % 2)
                 for li in range(0 if fused else nlists):
                     base = li * n
                     if slices > 1:

@@ -245,8 +245,12 @@ def ref_bounds(
     tight_lo: wp.array(dtype=wp.vec3),
     tight_hi: wp.array(dtype=wp.vec3),
     clip: int,
+    have_prev: int,
 ):
-    """Triangle bounds clipped to the node box, and the tight bounds of each node's references."""
+    """Triangle bounds clipped to the node box, and the tight bounds of each node's references. With
+    have_prev, ref_lo/ref_hi hold on entry the box this reference had in the parent (emit_refs): when
+    that box lies inside this node's box, so does the triangle's part in the parent, so the clipped
+    part is the same and the box is kept (no re-clipping; it is at most the parent's slack wider)."""
     j = wp.tid()
     p = refs[j]
     i = ref_node[j]
@@ -262,7 +266,16 @@ def ref_bounds(
     inside = tl[0] >= blo[0] and tl[1] >= blo[1] and tl[2] >= blo[2]
     inside = inside and th[0] <= bhi[0] and th[1] <= bhi[1] and th[2] <= bhi[2]
     if clip != 0 and not inside:
-        lo, hi = clipped_bounds(a, b, c, blo, bhi)
+        kept = bool(False)
+        if have_prev != 0:
+            pl = ref_lo[j]
+            ph = ref_hi[j]
+            kept = pl[0] >= blo[0] and pl[1] >= blo[1] and pl[2] >= blo[2]
+            kept = kept and ph[0] <= bhi[0] and ph[1] <= bhi[1] and ph[2] <= bhi[2]
+            lo = pl
+            hi = ph
+        if not kept:
+            lo, hi = clipped_bounds(a, b, c, blo, bhi)
     else:
         # clamp (not intersect): a triangle kept by the overlap test's slack still gets a valid box
         lo, hi = clamp_box(tl, th, blo, bhi)
@@ -614,8 +627,13 @@ def emit_refs(
     leaf_prims: wp.array(dtype=int),
     next_refs: wp.array(dtype=int),
     next_node: wp.array(dtype=int),
+    ref_lo: wp.array(dtype=wp.vec3),
+    ref_hi: wp.array(dtype=wp.vec3),
+    next_lo: wp.array(dtype=wp.vec3),
+    next_hi: wp.array(dtype=wp.vec3),
 ):
-    """Stable scatter: leaf references to the leaf lists, the others to the children's ranges."""
+    """Stable scatter: leaf references to the leaf lists, the others to the children's ranges (with
+    their box in this node, which ref_bounds may keep in the child)."""
     j = wp.tid()
     i = ref_node[j]
     p = refs[j]
@@ -628,10 +646,14 @@ def emit_refs(
         k = base + scan_l[j] - scan_l[st]
         next_refs[k] = p
         next_node[k] = child_off[i]
+        next_lo[k] = ref_lo[j]
+        next_hi[k] = ref_hi[j]
     if flag_r[j] != 0:
         k = base + cnt_l[i] + scan_r[j] - scan_r[st]
         next_refs[k] = p
         next_node[k] = child_off[i] + 1
+        next_lo[k] = ref_lo[j]
+        next_hi[k] = ref_hi[j]
 
 
 @wp.kernel

@@ -13,8 +13,8 @@ from .params import Param, check_budget
 TRAVERSALS = {"stack": 0, "restart": 1}
 
 # bytes held per reference while one level is built (refs, ref_node, clipped box 24, side flags,
-# their scans, next level's refs + ref_node) plus its final leaf entry
-_BUILD_BYTES_PER_REF = 4 + 4 + 24 + 4 * 4 + 8 + 4
+# their scans, next level's refs + ref_node + carried box 24) plus its final leaf entry
+_BUILD_BYTES_PER_REF = 4 + 4 + 24 + 4 * 4 + 8 + 24 + 4
 # per level node: box 24, start, count, tight box 24, axis, counts, 6 alloc/scan words, words 8, bins slot
 _BUILD_BYTES_PER_NODE = 24 + 8 + 24 + 4 + 8 + 24 + 8 + 8
 
@@ -191,14 +191,15 @@ class KdTreeAccel(Accel):
         m, r = 1, n
         node_total, leaf_total, depth = 0, 0, 0
         stopped_by = None
+        ref_lo = wp.empty(r, dtype=wp.vec3, device=dev)  # then each level's from emit_refs
+        ref_hi = wp.empty(r, dtype=wp.vec3, device=dev)
+        have_prev = 0
         while m > 0:
-            ref_lo = wp.empty(r, dtype=wp.vec3, device=dev)
-            ref_hi = wp.empty(r, dtype=wp.vec3, device=dev)
             tight_lo = wp.full(m, wp.vec3(big, big, big), dtype=wp.vec3, device=dev)
             tight_hi = wp.full(m, wp.vec3(-big, -big, -big), dtype=wp.vec3, device=dev)
             timed("bounds", lambda: wp.launch(
                 K.ref_bounds, r, [verts, refs, ref_node, nd_lo, nd_hi, ref_lo, ref_hi, tight_lo, tight_hi,
-                                 int(p("clip"))], device=dev))
+                                 int(p("clip")), have_prev], device=dev))
 
             need = wp.zeros(m + 1, dtype=int, device=dev)
             bin_slot = wp.empty(m + 1, dtype=int, device=dev)
@@ -273,6 +274,8 @@ class KdTreeAccel(Accel):
             next_refs = wp.empty(max(new_r, 1), dtype=int, device=dev)
             next_node = wp.empty(max(new_r, 1), dtype=int, device=dev)
             leaf_prims = wp.empty(max(leaf_r, 1), dtype=int, device=dev)
+            next_ref_lo = wp.empty(max(new_r, 1), dtype=wp.vec3, device=dev)
+            next_ref_hi = wp.empty(max(new_r, 1), dtype=wp.vec3, device=dev)
 
             def emit():
                 wp.launch(K.emit_nodes, m, [
@@ -280,7 +283,7 @@ class KdTreeAccel(Accel):
                     leaf_total, node_total + m, words, words_f, next_lo, next_hi, next_start, next_count], device=dev)
                 wp.launch(K.emit_refs, r, [
                     refs, ref_node, axis, nd_start, flag_l, flag_r, scan_l, scan_r, cnt_l, ref_off, leaf_off,
-                    child_off, leaf_prims, next_refs, next_node], device=dev)
+                    child_off, leaf_prims, next_refs, next_node, ref_lo, ref_hi, next_ref_lo, next_ref_hi], device=dev)
 
             timed("emit", emit)
             level_words.append(words)
@@ -292,6 +295,7 @@ class KdTreeAccel(Accel):
             m, r = new_m, new_r
             nd_lo, nd_hi, nd_start, nd_count = next_lo, next_hi, next_start, next_count
             refs, ref_node = next_refs, next_node
+            ref_lo, ref_hi, have_prev = next_ref_lo, next_ref_hi, 1
 
         # one contiguous node array (breadth-first, as emitted) and one leaf primitive list
         all_words = wp.empty(2 * node_total, dtype=int, device=dev)

@@ -1,6 +1,8 @@
 """Shared device math: the ray record, the hit record, the ray-triangle tests, ray-box and
 triangle-box tests. Every structure uses these, so each idea exists exactly once."""
 
+from typing import Any
+
 import warp as wp
 
 # Below this magnitude a direction component is treated as +0: the reciprocal becomes +BIG_INV and
@@ -98,9 +100,9 @@ def direction_scale(d: wp.vec3) -> float:
 
 
 @wp.func
-def dominant_axis(d: wp.vec3) -> int:
+def dominant_axis(d: Any) -> int:
     """The axis of the largest |d| component, ties to the lower axis: the watertight test's kz
-    (make_ray) and ray classification's cube face."""
+    (make_ray), ray classification's and the light buffer's cube face (d: vec3 or vec3d)."""
     ax = wp.abs(d[0])
     ay = wp.abs(d[1])
     az = wp.abs(d[2])

@@ -38,7 +38,8 @@ Why a query that uses the lists is exact (the build is conservative, float64 thr
 import warp as wp
 
 from .bvh import BvhHandle, bvh_closest_hit, bvh_ray, finish, traverse_wide4
-from .geometry import INF, Hit, Ray, RayBatch, Triangles, empty_hit, ray_interval, ray_valid, test_prim
+from .geometry import (INF, Hit, Ray, RayBatch, Triangles, dominant_axis, empty_hit, ray_interval, ray_valid,
+                       test_prim)
 
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
@@ -261,14 +262,7 @@ def cell_starts(keys: wp.array(dtype=int), total: int, starts: wp.array(dtype=in
 def direction_cell(w: wp.vec3d, res: int) -> int:
     """Key of the cell whose closed cone holds direction w (float64) by more than CELL_MARGIN; -1
     near a cell or face border (or for w = 0)."""
-    ax = wp.abs(w[0])
-    ay = wp.abs(w[1])
-    az = wp.abs(w[2])
-    k = int(0)
-    if ay > ax and ay >= az:
-        k = 1
-    elif az > ax and az > ay:
-        k = 2
+    k = dominant_axis(w)
     face = 2 * k
     if w[k] < wp.float64(0.0):
         face += 1

@@ -72,6 +72,27 @@ def test_budget_refusal_is_one_exception_for_every_kind(kind):
     wa.build(wa.Scene(v, f), kind, max_memory_bytes=1e9)  # a float budget is a number of bytes too
 
 
+# the kinds whose builds allocate through Accel.alloc, which counts every array until it is collected
+PEAK_TRACKED = ["two_level_grid", "irregular_grid"]
+
+
+@pytest.mark.parametrize("kind", PEAK_TRACKED)
+def test_budget_covers_the_tracked_peak(kind):
+    """A budget of exactly the build's tracked peak builds the same structure; one byte less refuses
+    (before the allocation that would pass it): every tracked array is checked, not only each pass's."""
+    from warp_accel.scenes.procedural import icosphere
+
+    v, f = icosphere(3)
+    scene = wa.Scene(v, f)
+    free = wa.build(scene, kind)
+    peak = free.stats["peak_live_bytes"]
+    assert peak >= free.memory_bytes() > 0
+    fits = wa.build(scene, kind, max_memory_bytes=peak)
+    assert fits.stats["peak_live_bytes"] == peak and fits.memory_bytes() == free.memory_bytes()
+    with pytest.raises(BudgetError, match="max_memory_bytes"):
+        wa.build(scene, kind, max_memory_bytes=peak - 1)
+
+
 def test_readme_parameter_table_is_generated():
     text = open(README).read()
     begin, end = "<!-- params:begin -->\n", "<!-- params:end -->"

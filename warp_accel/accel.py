@@ -2,6 +2,7 @@
 
 
 import time
+import weakref
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -349,6 +350,26 @@ def raise_for_bad_rays(bad, rays):
     raise ValueError(f"{count} invalid rays; first: ray {where}: {RAY_FLAG_MESSAGES[code]}")
 
 
+
+def _array_bytes(a: wp.array) -> int:
+    return int(a.size) * wp.types.type_size_in_bytes(a.dtype)
+
+
+class _LiveBytes:
+    """The bytes a build holds in tracked arrays, and their peak (no reference to the structure, so
+    the arrays' finalizers do not keep it alive)."""
+
+    def __init__(self):
+        self.now = 0
+        self.peak = 0
+
+    def take(self, nbytes: int):
+        self.now += nbytes
+        self.peak = max(self.peak, self.now)
+
+    def release(self, nbytes: int):
+        self.now -= nbytes
+
 class Accel:
     """Base of every structure. Subclasses implement ``_build()`` which sets ``self.handle`` (a
     ``wp.struct``), fills ``self.arrays`` (name -> wp.array owned by the structure, for exact memory
@@ -378,11 +399,13 @@ class Accel:
         self._load_modules()
         wp.synchronize_device(self.device)
         self.stats["pass_seconds"] = {}
-        self._live_bytes = 0
+        self._live = _LiveBytes()
         t0 = time.perf_counter()
         self._build()
         wp.synchronize_device(self.device)
         self.stats["build_seconds"] = time.perf_counter() - t0
+        if self._live.peak:  # the kinds that allocate through alloc()
+            self.stats["peak_live_bytes"] = self._live.peak
         self.stats["memory_bytes"] = self.memory_bytes()
 
     # ---- the build runtime every kind uses (one pass timer, one budgeted allocator)
@@ -412,18 +435,39 @@ class Accel:
         """The parameters a user lowers to fit the budget (named in BudgetError messages)."""
         return ""
 
-    def alloc(self, n, dtype=int, what: str = "") -> wp.array:
-        """``wp.empty`` after checking the live total (kept + temporary arrays) against the budget; pair
-        with ``free`` for temporaries so the live total stays the build's real peak."""
-        nbytes = int(n) * wp.types.type_size_in_bytes(dtype)
+    def alloc(self, n, dtype=int, what: str = "", fill=None) -> wp.array:
+        """``wp.empty`` (``wp.full`` with ``fill``) after checking the live total (the arrays this build
+        allocated here and still holds, plus ``hold``'s) against the budget. An array counts as live
+        until it is garbage collected (its views keep it), so the check covers the build's real peak."""
+        n = max(int(n), 1)
+        nbytes = n * wp.types.type_size_in_bytes(dtype)
         self.budget_check(what, nbytes, live=True)
-        self._live_bytes += nbytes
-        return wp.empty(max(int(n), 1), dtype=dtype, device=self.device)
+        if fill is None:
+            a = wp.empty(n, dtype=dtype, device=self.device)
+        else:
+            a = wp.full(n, fill, dtype=dtype, device=self.device)
+        return self.hold(a)
+
+    def hold(self, *arrays):
+        """Counts arrays made elsewhere (the scene's, clones) as live for this build until they are
+        collected; each array once. Returns the first."""
+        for a in arrays:
+            mark = getattr(a, "_budget_release", None)
+            if mark is None or mark[0] is not self._live:
+                a._budget_release = (self._live, weakref.finalize(a, self._live.release, _array_bytes(a)))
+                self._live.take(_array_bytes(a))
+        return arrays[0] if arrays else None
 
     def free(self, *arrays):
-        """Marks arrays from ``alloc`` as released (they go when the last reference does)."""
+        """Stops counting arrays now (for a caller that drops them itself)."""
         for a in arrays:
-            self._live_bytes -= a.size * wp.types.type_size_in_bytes(a.dtype)
+            mark = getattr(a, "_budget_release", None)
+            if mark is not None and mark[0] is self._live:
+                mark[1]()
+
+    @property
+    def _live_bytes(self) -> int:
+        return self._live.now
 
     # ---- hooks for subclasses
     def _check_params(self):

@@ -31,14 +31,6 @@ KIND = "irregular_grid"
 LOWER = "top_density / second_density"
 
 
-def _scan(src: wp.array, n: int, bound: int, what: str, lower: str = LOWER, limit: int = I32_MAX - 1):
-    """Exclusive scan of src[0:n+1] (src[n] must be 0); returns (offsets, total). ``bound`` is an upper
-    bound of the total (Python int): where it passes int32 the total is summed in int64 and checked
-    first (grid_common.checked_scan), so a wrapped scan never sizes an array."""
-    out = wp.empty(n + 1, dtype=int, device=src.device)
-    return out, checked_scan(src, out, n, bound, KIND, what, lower, limit)
-
-
 @register("irregular_grid")
 class IrregularGridAccel(Accel):
     """Parameters: ``preset`` ("default": top/second density 0.12/2.4, "paper": 0.15/3.0),
@@ -79,7 +71,8 @@ class IrregularGridAccel(Accel):
             "expansion_memo": Param(True, "never re-walk a face found blocked (same result, faster)", "bool"),
             "compress": Param(True, "16-byte cells where the voxel resolution is < 65536 per axis, else 32-byte",
                               "bool"),
-            "max_memory_bytes": Param(8 << 30, "the largest pass's arrays, checked before allocating", "bytes"),
+            "max_memory_bytes": Param(8 << 30, "the arrays the build holds at once (its peak), checked before each "
+                                      "allocation and before each pass", "bytes"),
             "keep_stages": Param(False, "tests: numpy snapshots of cells / references / map after every pass",
                                  "bool"),
         }
@@ -136,6 +129,18 @@ class IrregularGridAccel(Accel):
     def budget_hint(self):
         return "top_density / second_density"
 
+    def _scan(self, src: wp.array, n: int, bound: int, what: str, lower: str = LOWER, limit: int = I32_MAX - 1):
+        """Exclusive scan of src[0:n+1] (src[n] must be 0); returns (offsets, total). ``bound`` is an upper
+        bound of the total (Python int): where it passes int32 the total is summed in int64 and checked
+        first (grid_common.checked_scan), so a wrapped scan never sizes an array."""
+        out = self.alloc(n + 1, int, f"{what} offsets")
+        return out, checked_scan(src, out, n, bound, KIND, what, lower, limit)
+
+    def _clone(self, a: wp.array, what: str) -> wp.array:
+        out = self.alloc(a.shape[0], a.dtype, what)
+        wp.copy(out, a)
+        return out
+
     def _launch(self, kernel, dim, inputs):
         wp.launch(kernel, dim, inputs, device=self.device)
 
@@ -156,6 +161,7 @@ class IrregularGridAccel(Accel):
         tris = self.triangles()
         verts = self.scene.tri_verts_array(dev)  # (v0, v1, v2) whatever the triangle test
         self._verts = verts
+        self.hold(tris.data, verts)  # read by every pass
 
         with self.timed_pass("scene_box"):
             info = self._scene_box(verts, n)
@@ -187,7 +193,7 @@ class IrregularGridAccel(Accel):
         compact = self.param("compress") and int(max(self._vres)) < 65536
         if compact:
             with self.timed_pass("compress"):
-                cells = wp.empty(self._num_cells + 1, dtype=wp.vec4i, device=self.device)
+                cells = self.alloc(self._num_cells + 1, wp.vec4i, "16-byte cells")
                 self._launch(K.k_compress, self._num_cells, [self._cell_lo, self._cell_hi, cells])
             empty = wp.empty(0, dtype=wp.vec4i, device=self.device)
             h.compact, h.cells, h.cell_lo, h.cell_hi = 1, cells, empty, empty
@@ -228,7 +234,7 @@ class IrregularGridAccel(Accel):
         ntop = check_size(KIND, f"top cells {tuple(int(d) for d in dims)}", int(np.prod(dims)), "top_density",
                           MAX_TARGET - 1)
         # cap so the top grid cannot exhaust memory on absurd aspect ratios
-        self.budget_check("top grid", ntop * 40)
+        self.budget_check("top grid", ntop * 40, live=True)
         self._bmin, self._bmax = bmin, bmax
         self._dims = dims
         info = K.GridInfo()
@@ -238,27 +244,26 @@ class IrregularGridAccel(Accel):
         return info
 
     def _top_refs(self, verts, n, info):
-        dev = self.device
         dims = self._dims
         ntop = int(np.prod(dims))
         self._ntop = ntop
         top_size, top_inv = cell_sizes(self._bmin, self._bmax, dims)
         top_scale = wp.vec3(*top_inv.tolist())
-        counts = wp.zeros(n + 1, dtype=int, device=dev)
+        counts = self.alloc(n + 1, int, "counts", fill=0)
         self._launch(K.k_top_count, n, [verts, info.bmin, top_scale, info.dims, counts])
         # a triangle's bbox touches at most every top cell
-        offsets, r0 = _scan(counts, n, n * ntop, "top-level references", "top_density")
-        self.budget_check("top-level references", r0 * 16)
-        ref_prim = wp.empty(max(r0, 1), dtype=int, device=dev)
-        ref_cell = wp.empty(max(r0, 1), dtype=int, device=dev)
-        cell_count = wp.zeros(ntop, dtype=int, device=dev)
+        offsets, r0 = self._scan(counts, n, n * ntop, "top-level references", "top_density")
+        self.budget_check("top-level references", r0 * 16, live=True)
+        ref_prim = self.alloc(max(r0, 1), int, "top-level references")
+        ref_cell = self.alloc(max(r0, 1), int, "top-level references")
+        cell_count = self.alloc(ntop, int, "top cell counts", fill=0)
         self._launch(K.k_top_emit, n, [verts, info.bmin, top_scale, info.dims, offsets, ref_prim, ref_cell, cell_count])
         # per-top-cell octree depth from the (unfiltered) bbox counts; S = max depth
         max_shift = 0
         while (int(dims.max()) << (max_shift + 1)) < MAX_VRES:
             max_shift += 1
-        depth = wp.empty(ntop, dtype=int, device=dev)
-        max_depth = wp.zeros(1, dtype=int, device=dev)
+        depth = self.alloc(ntop, int, "depth")
+        max_depth = self.alloc(1, int, "max depth", fill=0)
         cell_ext = wp.vec3(*top_size.tolist())
         self._launch(K.k_top_depth, ntop, [cell_ext, self.density("second_density"), max_shift, cell_count, depth,
                                             max_depth])
@@ -272,7 +277,7 @@ class IrregularGridAccel(Accel):
         info.h = wp.vec3(*h.tolist())
         info.g = wp.vec3(*g.tolist())
         self.info = info
-        lvl_lo = wp.empty(ntop, dtype=wp.vec3i, device=dev)
+        lvl_lo = self.alloc(ntop, wp.vec3i, "top cells")
         self._launch(K.k_top_cells, ntop, [info, lvl_lo])
         if r0 > 0:
             self._launch(K.k_top_filter, r0, [verts, info, lvl_lo, ref_prim, ref_cell])
@@ -282,7 +287,6 @@ class IrregularGridAccel(Accel):
 
     def _octree(self, verts, info, lvl_lo, ref_prim, ref_cell, remaining):
         """Level by level: mark splits -> keep flags / child masks (exact test) -> stable emit."""
-        dev = self.device
         levels = []  # (lo, split, split_off, count, side, offset)
         kept = []  # (prim, global cell) arrays of the refs that stay in their level's leaves
         ncells = self._ntop
@@ -290,29 +294,29 @@ class IrregularGridAccel(Accel):
         side = 1 << self._shift
         offset = 0
         while True:
-            split = wp.zeros(ncells + 1, dtype=int, device=dev)
-            alloc = wp.empty if nrefs > 0 else wp.zeros  # k_classify writes every entry
-            kflag = alloc(nrefs + 1, dtype=int, device=dev)
-            mask = alloc(nrefs + 1, dtype=int, device=dev)
-            nchild = alloc(nrefs + 1, dtype=int, device=dev)
+            split = self.alloc(ncells + 1, int, "octree split flags", fill=0)
+            fill = None if nrefs > 0 else 0  # k_classify writes every entry
+            kflag = self.alloc(nrefs + 1, int, "octree reference flags", fill=fill)
+            mask = self.alloc(nrefs + 1, int, "octree reference flags", fill=fill)
+            nchild = self.alloc(nrefs + 1, int, "octree reference flags", fill=fill)
             half = side // 2
             if nrefs > 0:
                 # marks the splitting cells too (before `remaining` counts this level down)
                 self._launch(K.k_classify, nrefs, [verts, info, ref_prim, ref_cell, lvl_lo, half, remaining, split,
                                                     kflag, mask, nchild, nrefs])
             self._launch(K.k_dec_remaining, self._ntop, [remaining])
-            split_off, nsplit = _scan(split, ncells, ncells, "splitting cells")
-            kept_off, nkept = _scan(kflag, nrefs, nrefs, "kept references")
+            split_off, nsplit = self._scan(split, ncells, ncells, "splitting cells")
+            kept_off, nkept = self._scan(kflag, nrefs, nrefs, "kept references")
             # a reference goes to at most 8 children
-            child_off, nchildren = _scan(nchild, nrefs, 8 * nrefs, "octree child references", "second_density")
+            child_off, nchildren = self._scan(nchild, nrefs, 8 * nrefs, "octree child references", "second_density")
             if nsplit > 0:
                 # the next level's cells are voxel-map words too (map targets)
                 check_size(KIND, "voxel-map words", offset + ncells + 8 * nsplit, "second_density", MAX_TARGET - 1)
-                self.budget_check("octree level", 8 * nsplit * 40 + nrefs * 40 + nchildren * 8)
-            out_prim = wp.empty(max(nkept, 1), dtype=int, device=dev)
-            out_cell = wp.empty(max(nkept, 1), dtype=int, device=dev)
-            new_prim = wp.empty(max(nchildren, 1), dtype=int, device=dev)
-            new_cell = wp.empty(max(nchildren, 1), dtype=int, device=dev)
+                self.budget_check("octree level", 8 * nsplit * 40 + nrefs * 40 + nchildren * 8, live=True)
+            out_prim = self.alloc(max(nkept, 1), int, "kept references")
+            out_cell = self.alloc(max(nkept, 1), int, "kept references")
+            new_prim = self.alloc(max(nchildren, 1), int, "octree child references")
+            new_cell = self.alloc(max(nchildren, 1), int, "octree child references")
             if nrefs > 0:
                 self._launch(K.k_emit_level, nrefs, [ref_prim, ref_cell, kflag, kept_off, mask, child_off, split_off,
                                                       offset, out_prim, out_cell, new_prim, new_cell])
@@ -320,7 +324,7 @@ class IrregularGridAccel(Accel):
             levels.append((lvl_lo, split, split_off, ncells, side, offset))
             if nsplit == 0:
                 break
-            next_lo = wp.empty(8 * nsplit, dtype=wp.vec3i, device=dev)
+            next_lo = self.alloc(8 * nsplit, wp.vec3i, "octree child cells")
             self._launch(K.k_make_children, ncells, [lvl_lo, split, split_off, half, next_lo])
             offset += ncells
             lvl_lo, ncells, side = next_lo, 8 * nsplit, half
@@ -328,44 +332,43 @@ class IrregularGridAccel(Accel):
         return levels, kept
 
     def _concat(self, levels, kept):
-        dev = self.device
         last = levels[-1]
         words = check_size(KIND, "voxel-map words", last[5] + last[3], "second_density", MAX_TARGET - 1)
         nrefs = check_size(KIND, "references", sum(k[2] for k in kept), LOWER)
         # with merging on, the refs live at the start of the merge pool (unions are appended to it)
         cap = max(nrefs, 1) if float(self.param("merge_alpha")) <= 0.0 else min(3 * nrefs + 1024, I32_MAX)
-        self.budget_check("initial grid", words * 60 + cap * 4)
-        g_lo = wp.empty(words, dtype=wp.vec3i, device=dev)
-        g_side = wp.empty(words, dtype=int, device=dev)
-        g_leaf = wp.zeros(words + 1, dtype=int, device=dev)
-        g_child = wp.empty(words, dtype=int, device=dev)
+        self.budget_check("initial grid", words * 60 + cap * 4, live=True)
+        g_lo = self.alloc(words, wp.vec3i, "voxel-map words")
+        g_side = self.alloc(words, int, "voxel-map words")
+        g_leaf = self.alloc(words + 1, int, "voxel-map words", fill=0)
+        g_child = self.alloc(words, int, "voxel-map words")
         for lo, split, split_off, count, side, offset in levels:
             self._launch(K.k_level_to_global, count, [lo, split, split_off, offset, offset + count, side, g_lo, g_side,
                                                        g_leaf, g_child])
-        cid, ncells = _scan(g_leaf, words, words, "cells")
-        voxel_map = wp.empty(words, dtype=int, device=dev)
+        cid, ncells = self._scan(g_leaf, words, words, "cells")
+        voxel_map = self.alloc(words, int, "voxel map")
         # every cell is a leaf word: k_build_map_cells writes all of them, ranges included
-        cell_lo = wp.empty(ncells, dtype=wp.vec4i, device=dev)
-        cell_hi = wp.empty(ncells, dtype=wp.vec4i, device=dev)
+        cell_lo = self.alloc(ncells, wp.vec4i, "cells")
+        cell_hi = self.alloc(ncells, wp.vec4i, "cells")
         self._launch(K.k_build_map_cells, words, [g_lo, g_side, g_leaf, g_child, cid, voxel_map, cell_lo, cell_hi])
         if self.param("keep_stages"):  # tests: the input of the counting sort, for a reference sort
             self.concat_input = {"prim": np.concatenate([k[0].numpy()[: k[2]] for k in kept]),
                                  "word": np.concatenate([k[1].numpy()[: k[2]] for k in kept]),
                                  "cid": cid.numpy()[:words].copy()}
-        self._pool = wp.empty(cap, dtype=int, device=dev)
+        self._pool = self.alloc(cap, int, "reference pool")
         refs = self._pool[: max(nrefs, 1)]
         if nrefs > 0:
             # counting sort straight from each level's kept refs (no concatenation, no radix sort)
-            counts = wp.zeros(ncells + 1, dtype=int, device=dev)
+            counts = self.alloc(ncells + 1, int, "counts", fill=0)
             for prim, cell, cnt in kept:
                 if cnt:
                     self._launch(K.k_ref_counts, cnt, [cell, cid, counts])
-            first, _ = _scan(counts, ncells, nrefs, "references")
-            fill = wp.zeros(ncells, dtype=int, device=dev)
+            first, _ = self._scan(counts, ncells, nrefs, "references")
+            fill = self.alloc(ncells, int, "reference fill counts", fill=0)
             for prim, cell, cnt in kept:
                 if cnt:
                     self._launch(K.k_ref_scatter, cnt, [prim, cell, cid, first, fill, refs])
-            bad = wp.zeros(1, dtype=int, device=dev)
+            bad = self.alloc(1, int, "check flag", fill=0)
             self._launch(K.k_ref_ranges, ncells, [first, cell_lo, cell_hi, refs, bad])
             nbad = int(bad.numpy()[0])
             if nbad:
@@ -375,7 +378,7 @@ class IrregularGridAccel(Accel):
         self._level_words = [(lv[5], lv[3]) for lv in levels]
 
     def _check_ascending(self, where):
-        bad = wp.zeros(1, dtype=int, device=self.device)
+        bad = self.alloc(1, int, "check flag", fill=0)
         self._launch(K.k_check_ascending, self._num_cells, [self._cell_lo, self._cell_hi, self._refs, bad])
         nbad = int(bad.numpy()[0])
         if nbad:
@@ -390,20 +393,19 @@ class IrregularGridAccel(Accel):
             self._pool = None
             return
         rounds = 0
-        dev = self.device
         n = self._num_cells
         # every per-pass buffer is allocated once at the initial cell count (cells only shrink) and
         # used through views; the kernels reset what the next pass expects (prv, partner, absorbed)
-        self._mb = {k: wp.empty(n, dtype=int, device=dev) for k in ("nxt", "prv", "ucount", "partner", "absorbed",
+        self._mb = {k: self.alloc(n, int, "merge buffers") for k in ("nxt", "prv", "ucount", "partner", "absorbed",
                                                                      "new_id")}
         for k in ("keep", "newcount", "new_index", "ref_off"):
-            self._mb[k] = wp.empty(n + 1, dtype=int, device=dev)
-        self._mb["broken"] = wp.zeros(1, dtype=int, device=dev)
+            self._mb[k] = self.alloc(n + 1, int, "merge buffers")
+        self._mb["broken"] = self.alloc(1, int, "merge flag", fill=0)
         # double buffers (current, next) of the per-cell state
-        self._mdb = {"lo": (self._cell_lo, wp.empty(n, dtype=wp.vec4i, device=dev)),
-                     "hi": (self._cell_hi, wp.empty(n, dtype=wp.vec4i, device=dev))}
+        self._mdb = {"lo": (self._cell_lo, self.alloc(n, wp.vec4i, "merge cell buffers")),
+                     "hi": (self._cell_hi, self.alloc(n, wp.vec4i, "merge cell buffers"))}
         for k, t in (("stamp", int), ("rejpass", wp.vec3i), ("nbr", wp.vec3i)):
-            self._mdb[k] = (wp.empty(n, dtype=t, device=dev), wp.empty(n, dtype=t, device=dev))
+            self._mdb[k] = (self.alloc(n, t, "merge cell buffers"), self.alloc(n, t, "merge cell buffers"))
         self._launch(K.k_merge_init, n, [self._mb["prv"], self._mb["partner"], self._mb["absorbed"],
                                          self._mdb["stamp"][0], self._mdb["rejpass"][0], self._mdb["nbr"][0]])
         # per-cell memory of rejected proposals (see k_merge_propose)
@@ -429,33 +431,31 @@ class IrregularGridAccel(Accel):
             raise RuntimeError("irregular_grid: a merge chain longer than the cell count (build bug)")
         if self._merged_any:
             # exact-size arrays (views of the n-sized buffers would keep the buffers alive)
-            self._cell_lo = wp.clone(self._cell_lo)
-            self._cell_hi = wp.clone(self._cell_hi)
+            self._cell_lo = self._clone(self._cell_lo, "cells")
+            self._cell_hi = self._clone(self._cell_hi, "cells")
             nbad = self._compact_refs()  # checks the order on the way
             if nbad:
                 raise RuntimeError(f"irregular_grid: {nbad} references out of order after merge (build bug)")
         else:
             if self._pool.shape[0] > self._refs.shape[0]:
-                self._refs = wp.clone(self._refs)  # exact size: the pool's spare room is not kept
+                self._refs = self._clone(self._refs, "references")  # exact size: the pool's spare room is not kept
             self._check_ascending("merge")
         self._stamp = self._rejpass = self._nbr = self._mb = self._mdb = self._pool = None
 
     def _compact_refs(self):
         """Merge passes append unions to a growing pool; one pass lays the refs out in cell order."""
-        dev = self.device
         n = self._num_cells
-        counts = wp.zeros(n + 1, dtype=int, device=dev)
+        counts = self.alloc(n + 1, int, "counts", fill=0)
         self._launch(K.k_cell_counts, n, [self._cell_lo, self._cell_hi, counts])
         # the cells' refs are ranges of the pool
-        first, total = _scan(counts, n, self._pool_size, "references")
-        refs = wp.empty(max(total, 1), dtype=int, device=dev)
-        bad = wp.zeros(1, dtype=int, device=dev)
+        first, total = self._scan(counts, n, self._pool_size, "references")
+        refs = self.alloc(max(total, 1), int, "compacted references")
+        bad = self.alloc(1, int, "check flag", fill=0)
         self._launch(K.k_compact_refs, n, [self._cell_lo, self._cell_hi, self._refs, first, refs, bad])
         self._refs, self._num_refs = refs, total
         return int(bad.numpy()[0])
 
     def _merge_pass(self, axis, sched):
-        dev = self.device
         n = self._num_cells
         mb = self._mb
         self._pass_id += 1
@@ -478,10 +478,10 @@ class IrregularGridAccel(Accel):
         nunion = checked_scan(newcount[: n + 1], ref_off, n + 1, self._pool_size, KIND, "merged references", LOWER)
         base = self._pool_size
         need = max(check_size(KIND, "merge pool references", base + nunion, LOWER), 1)
-        self.budget_check("merge reference pool", (base + nunion) * 4 * 2)
+        self.budget_check("merge reference pool", (base + nunion) * 4 * 2, live=True)
         if self._pool.shape[0] < need:
             # geometric growth: the unions of later passes are appended without copying the pool
-            pool = wp.empty(min(max(need, 2 * base, 1024), I32_MAX), dtype=int, device=dev)
+            pool = self.alloc(min(max(need, 2 * base, 1024), I32_MAX), int, "merge reference pool")
             if base > 0:
                 wp.copy(pool, self._refs, count=base)
             self._pool = pool
@@ -511,13 +511,12 @@ class IrregularGridAccel(Accel):
 
     # ---- flattening
     def _flatten(self):
-        dev = self.device
         old = self._map
         words = old.shape[0]
-        depth = wp.empty(words, dtype=int, device=dev)  # k_collapse writes every word (levels tile the map)
+        depth = self.alloc(words, int, "map depths")  # k_collapse writes every word (levels tile the map)
         for offset, count in reversed(self._level_words):
             self._launch(K.k_collapse, count, [old, depth, offset])
-        node_off = wp.full(words, -1, dtype=int, device=dev)
+        node_off = self.alloc(words, int, "flattened map offsets", fill=-1)
         base = self._ntop
         nlev = len(self._level_words)
         span = self.param("flatten_span")
@@ -525,16 +524,16 @@ class IrregularGridAccel(Accel):
         per_level = []
         for lv in roots:
             offset, count = self._level_words[lv]
-            sizes = wp.zeros(count + 1, dtype=int, device=dev)
+            sizes = self.alloc(count + 1, int, "flattened node sizes", fill=0)
             self._launch(K.k_node_sizes, count, [old, depth, offset, span, sizes])
             # a node takes 8^span words at most
-            scanned, total = _scan(sizes, count, count << (3 * span), "flattened voxel-map words", LOWER,
+            scanned, total = self._scan(sizes, count, count << (3 * span), "flattened voxel-map words", LOWER,
                                    MAX_TARGET - 1)
             base = check_size(KIND, "flattened voxel-map words", base + total, LOWER, MAX_TARGET - 1)
             self._launch(K.k_node_offsets, count, [old, offset, base - total, scanned, node_off])
             per_level.append((offset, count, scanned, total))
-        self.budget_check("flattened voxel map", base * 4)
-        new = wp.empty(base, dtype=int, device=dev)
+        self.budget_check("flattened voxel map", base * 4, live=True)
+        new = self.alloc(base, int, "flattened voxel map")
         self._launch(K.k_flat_top, self._ntop, [old, depth, node_off, span, new])
         for offset, count, scanned, total in per_level:
             if total > 0:
@@ -546,17 +545,16 @@ class IrregularGridAccel(Accel):
         passes = self.param("expansion_passes")
         if passes == 0 or self._num_cells == 0:
             return
-        dev = self.device
         n = self._num_cells
         subset_only = 1 if self.param("expansion_subset_only") else 0
         face_memo = 1 if subset_only and self.param("expansion_memo") else 0
-        tri_lo = wp.empty(self.scene.num_triangles, dtype=wp.vec3, device=dev)
-        tri_hi = wp.empty(self.scene.num_triangles, dtype=wp.vec3, device=dev)
+        tri_lo = self.alloc(self.scene.num_triangles, wp.vec3, "triangle boxes")
+        tri_hi = self.alloc(self.scene.num_triangles, wp.vec3, "triangle boxes")
         if not subset_only:
             self._launch(K.k_tri_boxes, self.scene.num_triangles, [self._verts, tri_lo, tri_hi])
-        retry = wp.full(n, 7, dtype=int, device=dev)
-        box = wp.empty(2 * n, dtype=wp.vec4i, device=dev)  # (lo, hi) pairs, double buffered
-        box_b = wp.empty(2 * n, dtype=wp.vec4i, device=dev)
+        retry = self.alloc(n, int, "expansion retry masks", fill=7)
+        box = self.alloc(2 * n, wp.vec4i, "expansion boxes")  # (lo, hi) pairs, double buffered
+        box_b = self.alloc(2 * n, wp.vec4i, "expansion boxes")
         self._launch(K.k_pack_boxes, n, [self._cell_lo, self._cell_hi, box])
         for p in range(passes):
             for axis in range(3):

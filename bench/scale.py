@@ -265,7 +265,8 @@ def child(spec):
                    peak_rss_growth_bytes=_peak() - rss0, traceback=traceback.format_exc()[-3000:])
         return row
     row.update(status="built", build_seconds=accel.stats["build_seconds"], build_wall_seconds=time.perf_counter() - tb,
-               memory_bytes=accel.memory_bytes(), peak_rss_growth_bytes=_peak() - rss0)
+               memory_bytes=accel.memory_bytes(), peak_rss_growth_bytes=_peak() - rss0,
+               peak_live_bytes=accel.stats.get("peak_live_bytes"))
     row["over_budget"] = row["peak_rss_growth_bytes"] > limit
     row["memory_bytes_per_tri"] = row["memory_bytes"] / n
     row["peak_rss_growth_per_tri"] = row["peak_rss_growth_bytes"] / n
@@ -310,6 +311,10 @@ def child(spec):
     row["max_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     row["load_average_after"] = os.getloadavg()
     return row
+
+
+def _mib(nbytes):
+    return "-" if not nbytes else f"{nbytes / 2**20:.0f}"
 
 
 def _peak():
@@ -697,6 +702,8 @@ def markdown(result, png=None, link=None):
          "Each row is one build in a fresh process. *build s*: `accel.stats['build_seconds']` (module loading "
          "excluded). *memory B/tri*: `accel.memory_bytes()` / N. *peak RSS growth*: the process's high-water "
          "RSS during the build above its RSS before it (scene already made), in MiB and bytes per triangle. "
+         "*tracked peak*: `stats['peak_live_bytes']`, the most bytes the build held at once in the arrays its "
+         "budget counts (the scene's included; kinds that allocate through `Accel.alloc`, else '-'). "
          f"*MRay/s*: {result['settings']['rays']:,} primary camera rays (outside view along the box diagonal), all "
          "threads, median of 3 after a warm-up (one trace when it takes over 1 s). *cost/ray*: mean node/cell "
          "visits + triangle tests per ray. *agree*: fraction of rays with the same hit/miss and t "
@@ -725,9 +732,9 @@ def markdown(result, png=None, link=None):
         L.append(f"| {fam} | {kind} | {_b(e['build_seconds'])} | {_b(e['memory_bytes_per_tri'])} | {_b(e['mrays'])} | "
                  f"{fmt_n(e['largest_built']) if e['largest_built'] else '-'} |")
     L += ["", "**Rows**", "",
-          "| scene | N | kind | status | build s | memory B/tri | peak RSS growth MiB (B/tri) | budget GiB | "
-          "MRay/s | cost/ray | hit rate | agree | note |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "| scene | N | kind | status | build s | memory B/tri | peak RSS growth MiB (B/tri) | tracked peak MiB | "
+          "budget GiB | MRay/s | cost/ray | hit rate | agree | note |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
         budget = r.get("params", {}).get("max_memory_bytes")
         bud = f"{budget / GIB:.1f}" if budget else ("none" if r.get("budget_param") is False else "-")
@@ -751,7 +758,7 @@ def markdown(result, png=None, link=None):
                 note = (note + "; " if note else "") + "peak RSS growth above the budget"
             L.append(f"| {r['family']} | {fmt_n(r['n'])} | {r['kind']} | built | {r['build_seconds']:.3g} | "
                      f"{r['memory_bytes_per_tri']:.1f} | {r['peak_rss_growth_bytes'] / 2**20:.0f} "
-                     f"({r['peak_rss_growth_per_tri']:.0f}) | {bud} | {_g(r.get('mrays'))} | {_g(r.get('mean_cost'))} | "
+                     f"({r['peak_rss_growth_per_tri']:.0f}) | {_mib(r.get('peak_live_bytes'))} | {bud} | {_g(r.get('mrays'))} | {_g(r.get('mean_cost'))} | "
                      f"{_g(r.get('hit_rate'))} | {agree} | {note} |")
         else:
             msg = r.get("message", "").replace("|", "/").replace("\n", " ")
@@ -761,7 +768,7 @@ def markdown(result, png=None, link=None):
                          f"{r['peak_rss_growth_bytes'] / 2**20:.0f} MiB)")
             if r.get("note"):
                 extra += f"; it was started as a refusal probe ({r['note']})"
-            L.append(f"| {r['family']} | {fmt_n(r['n'])} | {r['kind']} | {r['status']} | - | - | - | {bud} | - | - | - | - | "
+            L.append(f"| {r['family']} | {fmt_n(r['n'])} | {r['kind']} | {r['status']} | - | - | - | - | {bud} | - | - | - | - | "
                      f"{msg}{extra} |")
     bad = [r for r in result["rows"] if r["status"] in ("crashed", "killed")]
     L += ["", "**Crashes and kills**: " + ("none." if not bad else "")]

@@ -73,13 +73,14 @@ def test_budget_refusal_is_one_exception_for_every_kind(kind):
 
 
 # the kinds whose builds allocate through Accel.alloc, which counts every array until it is collected
-PEAK_TRACKED = ["two_level_grid", "irregular_grid"]
+PEAK_TRACKED = ["two_level_grid", "irregular_grid", "bvh"]
 
 
 @pytest.mark.parametrize("kind", PEAK_TRACKED)
 def test_budget_covers_the_tracked_peak(kind):
-    """A budget of exactly the build's tracked peak builds the same structure; one byte less refuses
-    (before the allocation that would pass it): every tracked array is checked, not only each pass's."""
+    """A budget of the build's tracked peak (or of its up-front estimate where that is larger) builds
+    the same structure; one byte less refuses, up front or before the allocation that would pass it:
+    every tracked array is checked, not only each pass's."""
     from warp_accel.scenes.procedural import icosphere
 
     v, f = icosphere(3)
@@ -87,10 +88,11 @@ def test_budget_covers_the_tracked_peak(kind):
     free = wa.build(scene, kind)
     peak = free.stats["peak_live_bytes"]
     assert peak >= free.memory_bytes() > 0
-    fits = wa.build(scene, kind, max_memory_bytes=peak)
+    need = max(peak, free.build_bytes_estimate() if hasattr(free, "build_bytes_estimate") else 0)
+    fits = wa.build(scene, kind, max_memory_bytes=need)
     assert fits.stats["peak_live_bytes"] == peak and fits.memory_bytes() == free.memory_bytes()
     with pytest.raises(BudgetError, match="max_memory_bytes"):
-        wa.build(scene, kind, max_memory_bytes=peak - 1)
+        wa.build(scene, kind, max_memory_bytes=need - 1)
 
 
 def test_readme_parameter_table_is_generated():

@@ -90,8 +90,9 @@ class BvhAccel(Accel):
                                hi=int(K.STACK_SIZE)),
             "slices": Param(None, "partition work items per node; None: 1 on the CPU, 4 on a GPU", "int", lo=1,
                             hi=1024, none=True),
-            "max_memory_bytes": Param(4 * 2**30, "the build's peak (kept plus temporary arrays), checked before "
-                                      "allocating", "bytes"),
+            "max_memory_bytes": Param(4 * 2**30, "the arrays the build holds at once (its peak), checked before "
+                                      "building (an estimate up to the level loop) and before each allocation",
+                                      "bytes"),
             "rebuild_growth": Param(1.3, "update(mode='auto') rebuilds when a refit's SAH cost exceeds the last "
                                     "build's by this factor", "number", lo=1.0),
         }
@@ -103,7 +104,8 @@ class BvhAccel(Accel):
             raise ValueError(f"bvh: bounding_volume={bv!r} has the ordered traversal only; got traversal="
                              f"{self.param('traversal')!r}, any_traversal={self.param('any_traversal')!r} (use "
                              f"'ordered' or 'auto')")
-        check_budget("bvh", self.build_bytes_estimate(), self.param("max_memory_bytes"), "the build (estimated peak)")
+        check_budget("bvh", self.build_bytes_estimate(), self.param("max_memory_bytes"),
+                     "the build up to its level loop (estimated)")
         # balanced halving must reach max_leaf_size within max_depth
         n = self.scene.num_triangles
         if self.keeps_wide() and (max(1, n) - 1) >> (31 - self.leaf_bits()) > 0:
@@ -162,20 +164,23 @@ class BvhAccel(Accel):
         return any(t in WIDE_TRAVERSALS for t in self._selected())
 
     def build_bytes_estimate(self) -> int:
-        """Upper bound of the build's peak memory, from the array sizes _build allocates."""
+        """Bytes the build holds at once up to the end of its level loop (checked before anything is
+        built), from the sizes _build allocates there (all sized by n; the binary tree at its largest,
+        2n - 1 nodes). The level scratch goes before the depth-first pass, and the later passes (kept
+        nodes, the 4-wide collapse, node volumes) are sized from the real node count: each of their
+        arrays is checked by Accel.alloc as it is made (stats["peak_live_bytes"] is the build's peak)."""
         n = self.scene.num_triangles
         lists = 1 if self.param("builder") == "binned_sah" else 3
-        slices = self.param("slices") or 4
-        per_tri = (36  # triangle boxes and centroids
+        slices = self.param("slices") or (1 if self.device.is_cpu else 4)
+        per_tri = (2 * 36  # the triangles' vertices and the triangle test's copy (one array where they agree)
+                   + 36  # triangle boxes and centroids
                    + 2 * 60  # breadth-first node records (2n nodes at most)
                    + lists * 2 * (4 + 24)  # ping-pong lists with their slot boxes
-                   + 4 + 12 + 60 + 16 + 8 + 8 * slices  # side, sweep areas, per-level scratch
-                   + (16 if lists == 3 else 0)  # sort keys and values
-                   + 2 * NODE_BYTES + 4 + 36 + 8)  # the kept nodes, order, triangles; sizes, dfs
-        if self.keeps_wide():
-            per_tri += 2 * WIDE_NODE_BYTES + 16 + 2 * 52  # wide nodes (<= interior binary nodes) and a copy; scratch
-        if self.param("bounding_volume") != "aabb":
-            per_tri += 2 * (BOUNDING_VOLUMES[self.param("bounding_volume")][2] + 8)  # node volumes, slot ranges
+                   + (4 if lists == 3 else 0)  # per-primitive side
+                   + (12 if self.param("builder") == "sweep_sah" else 0)  # sweep areas
+                   + 64 + 16 + 8  # per-level evaluation (costs, axes, counts, bins, child boxes), split rules
+                   + (8 * slices if slices > 1 else 0)  # per-slice counts and offsets
+                   + (16 if lists == 3 else 0))  # sort keys and values
         if self.param("builder") in BOTTOM_UP or self.param("reinsert_passes") > 0:
             per_tri += (2 * 44 + 4  # the pointer tree (2n nodes: box, children, parent, leaf range), plist
                         + 16 + 2 * 4 + 5 * 4  # Morton keys and values; cluster lists; per-pass flags and scans
@@ -212,9 +217,9 @@ class BvhAccel(Accel):
         slot range."""
         _, code, nbytes = BOUNDING_VOLUMES[self.param("bounding_volume")]
         dev = self.device
-        ranges = wp.empty(num_nodes, dtype=wp.vec2i, device=dev)
+        ranges = self.alloc(num_nodes, wp.vec2i, "node volume ranges")
         wp.launch(K.node_ranges_serial, 1, [num_nodes, nodes, ranges], device=dev)
-        bv = wp.empty(num_nodes * nbytes // 16, dtype=wp.vec4, device=dev)
+        bv = self.alloc(num_nodes * nbytes // 16, wp.vec4, "node volumes")
         wp.launch(K.node_volumes, num_nodes, [code, nodes, ranges, verts, order, bv], device=dev)
         return bv
 
@@ -276,21 +281,21 @@ class BvhAccel(Accel):
                 parallel.run_interleaved(part, m, part_threads, min_per_thread=1)
 
         max_nodes = max(1, 2 * n - 1)
-        verts = self.scene.tri_verts_array(dev)
+        verts = self.hold(self.scene.tri_verts_array(dev))
 
         # --- per-triangle boxes and centroids, root bounds
         def alloc():
             a = {}
-            a["tri_lo"] = wp.empty(n, dtype=wp.vec3, device=dev)
-            a["tri_hi"] = wp.empty(n, dtype=wp.vec3, device=dev)
-            a["cent"] = wp.empty(n, dtype=wp.vec3, device=dev)
-            a["n_lo"] = wp.empty(max_nodes, dtype=wp.vec3, device=dev)
-            a["n_hi"] = wp.empty(max_nodes, dtype=wp.vec3, device=dev)
-            a["n_clo"] = wp.empty(max_nodes, dtype=wp.vec3, device=dev)
-            a["n_chi"] = wp.empty(max_nodes, dtype=wp.vec3, device=dev)
-            a["n_start"] = wp.zeros(max_nodes, dtype=int, device=dev)
-            a["n_count"] = wp.zeros(max_nodes, dtype=int, device=dev)
-            a["n_child"] = wp.full(max_nodes, -1, dtype=int, device=dev)
+            a["tri_lo"] = self.alloc(n, wp.vec3, "tri_lo")
+            a["tri_hi"] = self.alloc(n, wp.vec3, "tri_hi")
+            a["cent"] = self.alloc(n, wp.vec3, "cent")
+            a["n_lo"] = self.alloc(max_nodes, wp.vec3, "n_lo")
+            a["n_hi"] = self.alloc(max_nodes, wp.vec3, "n_hi")
+            a["n_clo"] = self.alloc(max_nodes, wp.vec3, "n_clo")
+            a["n_chi"] = self.alloc(max_nodes, wp.vec3, "n_chi")
+            a["n_start"] = self.alloc(max_nodes, int, "n_start", fill=0)
+            a["n_count"] = self.alloc(max_nodes, int, "n_count", fill=0)
+            a["n_child"] = self.alloc(max_nodes, int, "n_child", fill=-1)
             return a
 
         A = timed("alloc", alloc)
@@ -306,44 +311,44 @@ class BvhAccel(Accel):
             ct, ct_root, ct_num = self._ploc_tree(A, launch, timed)
         else:
             # --- primitive lists: one in any order (binned), or one per axis sorted by centroid
-            lists = wp.empty(nlists * n, dtype=int, device=dev)
-            other = wp.empty(nlists * n, dtype=int, device=dev)
+            lists = self.alloc(nlists * n, int, "lists")
+            other = self.alloc(nlists * n, int, "other")
             bufs = [lists, other]  # level L reads bufs[L % 2] and writes bufs[(L + 1) % 2]
             if nlists == 1:
                 launch("lists", K.iota, n, [lists])
             else:
-                keys = wp.empty(2 * n, dtype=float, device=dev)
-                vals = wp.empty(2 * n, dtype=int, device=dev)
+                keys = self.alloc(2 * n, float, "keys")
+                vals = self.alloc(2 * n, int, "vals")
                 for axis in range(3):
                     launch("sort", K.centroid_keys, n, [A["cent"], axis, keys, vals])
                     timed("sort", wp.utils.radix_sort_pairs, keys, vals, n)
                     launch("sort", K.copy_int, n, [vals, lists, axis * n])
                 del keys, vals
-            slo = wp.empty(nlists * n, dtype=wp.vec3, device=dev)
-            shi = wp.empty(nlists * n, dtype=wp.vec3, device=dev)
+            slo = self.alloc(nlists * n, wp.vec3, "slo")
+            shi = self.alloc(nlists * n, wp.vec3, "shi")
             launch("lists", K.gather_slots, nlists * n, [lists, A["tri_lo"], A["tri_hi"], slo, shi])
-            other_lo = wp.empty(nlists * n, dtype=wp.vec3, device=dev)
-            other_hi = wp.empty(nlists * n, dtype=wp.vec3, device=dev)
-            side = wp.zeros(n if nlists == 3 else 1, dtype=int, device=dev)  # per-prim side, three lists only
-            right_area = wp.empty(3 * n, dtype=float, device=dev) if sweep_levels > 0 else None
+            other_lo = self.alloc(nlists * n, wp.vec3, "other_lo")
+            other_hi = self.alloc(nlists * n, wp.vec3, "other_hi")
+            side = self.alloc(n if nlists == 3 else 1, int, "side", fill=0)  # per-prim side, three lists only
+            right_area = self.alloc(3 * n, float, "right_area") if sweep_levels > 0 else None
 
             # per-level scratch, sized for the widest level (<= n nodes)
             cap = max(1, n)
-            e_cost = wp.empty(cap, dtype=float, device=dev)
-            e_axis = wp.empty(cap, dtype=int, device=dev)
-            e_nleft = wp.empty(cap, dtype=int, device=dev)
-            e_bin = wp.empty(cap, dtype=int, device=dev)
-            e_box = wp.empty(4 * cap, dtype=wp.vec3, device=dev)  # per node: left lo, hi, right lo, hi
+            e_cost = self.alloc(cap, float, "e_cost")
+            e_axis = self.alloc(cap, int, "e_axis")
+            e_nleft = self.alloc(cap, int, "e_nleft")
+            e_bin = self.alloc(cap, int, "e_bin")
+            e_box = self.alloc(4 * cap, wp.vec3, "e_box")  # per node: left lo, hi, right lo, hi
             E = [e_cost, e_axis, e_nleft, e_bin, e_box]
-            s_rule = wp.empty(cap, dtype=int, device=dev)
-            s_axis = wp.empty(cap, dtype=int, device=dev)
-            s_nleft = wp.empty(cap, dtype=int, device=dev)
-            s_bin = wp.empty(cap, dtype=int, device=dev)
-            do_split = wp.empty(cap + 1, dtype=int, device=dev)
-            child_off = wp.empty(cap + 1, dtype=int, device=dev)
+            s_rule = self.alloc(cap, int, "s_rule")
+            s_axis = self.alloc(cap, int, "s_axis")
+            s_nleft = self.alloc(cap, int, "s_nleft")
+            s_bin = self.alloc(cap, int, "s_bin")
+            do_split = self.alloc(cap + 1, int, "do_split")
+            child_off = self.alloc(cap + 1, int, "child_off")
             child_off_host = child_off.numpy() if dev.is_cpu else None
-            slice_left = wp.empty(cap * slices + 1, dtype=int, device=dev) if slices > 1 else None
-            slice_off = wp.empty(cap * slices + 1, dtype=int, device=dev) if slices > 1 else do_split  # unread
+            slice_left = self.alloc(cap * slices + 1, int, "slice_left") if slices > 1 else None
+            slice_off = self.alloc(cap * slices + 1, int, "slice_off") if slices > 1 else do_split  # unread
             levels = []  # (begin, end) of each level's nodes
             lb, le = 0, 1
             level = 0
@@ -418,15 +423,25 @@ class BvhAccel(Accel):
 
             num_nodes = levels[-1][1]
             depth = len(levels) - 1
+            # the level scratch goes before the depth-first pass allocates the kept nodes (the build's
+            # peak is then the larger of the level loop and the collapse, not their sum); the recorded
+            # launches hold their arguments
+            recorded.clear()
+            del slo, shi, other_lo, other_hi, side, right_area, E, e_cost, e_axis, e_nleft, e_bin, e_box
+            del s_rule, s_axis, s_nleft, s_bin, do_split, child_off, child_off_host, slice_left, slice_off
+            keep_a = reinsert_passes > 0  # _emit_tree reads the node arrays
+            if not keep_a:
+                for key in ("tri_lo", "tri_hi", "cent", "n_clo", "n_chi"):
+                    del A[key]
             # the ordered traversal pushes at most one entry per level below the root
             if depth > max_depth or depth > int(K.STACK_SIZE):
                 raise ValueError(f"bvh: depth {depth} exceeds max_depth {max_depth} (builder bug)")
 
             # --- depth-first order: subtree sizes bottom-up, offsets top-down, then scatter
-            size = wp.empty(num_nodes, dtype=int, device=dev)
-            dfs = wp.zeros(num_nodes, dtype=int, device=dev)
-            nodes = wp.empty(num_nodes, dtype=K.BvhNode, device=dev)
-            order = wp.empty(n, dtype=int, device=dev)
+            size = self.alloc(num_nodes, int, "size")
+            dfs = self.alloc(num_nodes, int, "dfs", fill=0)
+            nodes = self.alloc(num_nodes, K.BvhNode, "nodes")
+            order = self.alloc(n, int, "order")
             if dev.is_cpu:
                 # one thread anyway: all levels in one launch (two launches per level before)
                 level_end = wp.array([le for _, le in levels], dtype=int, device=dev)
@@ -439,7 +454,10 @@ class BvhAccel(Accel):
                     replay("dfs", K.emit_level, le - lb, [lb, A["n_child"], size, A["n_lo"], A["n_hi"], A["n_start"],
                                                           A["n_count"], dfs, bufs[level % 2], nodes, order], (0,),
                            parity=level % 2)
-            del bufs, lists, other
+            del bufs, lists, other, size, dfs
+            recorded.clear()
+            if not keep_a:
+                A.clear()
         if reinsert_passes > 0 and ct is None:
             ct, ct_root, ct_num = self._cluster_tree_of(nodes, order, num_nodes, launch, timed)
         if reinsert_passes > 0:
@@ -450,9 +468,10 @@ class BvhAccel(Accel):
 
         # --- triangles in leaf order (one copy, in the layout of triangle_test)
         src = timed("reorder", self.triangles)
+        self.hold(src.data)
         tris = K.Triangles()
         tris.fast = src.fast
-        tris.data = wp.empty(3 * n, dtype=wp.vec3, device=dev)
+        tris.data = self.alloc(3 * n, wp.vec3, "tris.data")
         launch("reorder", K.reorder_tris, n, [order, src.data, tris.data])
         self.arrays["triangles"] = tris.data
         self.arrays["nodes"] = nodes
@@ -467,15 +486,15 @@ class BvhAccel(Accel):
         if self.keeps_wide():
             cap = max(1, (num_nodes + 1) // 2)  # <= the binary interior nodes, or 1 (a one-leaf tree)
             leaf_bits = self.leaf_bits()
-            height = wp.empty(num_nodes, dtype=int, device=dev)
-            wtmp = wp.empty(cap, dtype=K.Bvh4Node, device=dev)
-            scratch = [wp.empty(cap, dtype=int, device=dev) for _ in range(4)]
-            info = wp.zeros(5, dtype=int, device=dev)
-            sub_n = wp.empty(num_nodes, dtype=int, device=dev)
-            sub_first = wp.empty(num_nodes, dtype=int, device=dev)
-            fcost = wp.empty(num_nodes, dtype=wp.vec4, device=dev)
-            fsplit = wp.empty(num_nodes, dtype=wp.vec4i, device=dev)
-            leafwin = wp.empty(num_nodes, dtype=int, device=dev)
+            height = self.alloc(num_nodes, int, "height")
+            wtmp = self.alloc(cap, K.Bvh4Node, "wtmp")
+            scratch = [self.alloc(cap, int, "scratch") for _ in range(4)]
+            info = self.alloc(5, int, "info", fill=0)
+            sub_n = self.alloc(num_nodes, int, "sub_n")
+            sub_first = self.alloc(num_nodes, int, "sub_first")
+            fcost = self.alloc(num_nodes, wp.vec4, "fcost")
+            fsplit = self.alloc(num_nodes, wp.vec4i, "fsplit")
+            leafwin = self.alloc(num_nodes, int, "leafwin")
             launch("collapse", K.collapse_costs, 1, [num_nodes, nodes, ratio, max_leaf, sub_n, sub_first, height,
                                                      fcost, fsplit, leafwin])
             wide_sah = float(fcost[0:1].numpy()[0][0])
@@ -486,7 +505,7 @@ class BvhAccel(Accel):
             if wide_info[1] > int(K.WIDE_STACK_SIZE):
                 raise ValueError(f"bvh: the wide traversal needs {wide_info[1]} stack entries > "
                                  f"{int(K.WIDE_STACK_SIZE)} (builder bug)")
-            wnodes = wp.empty(wide_info[0], dtype=K.Bvh4Node, device=dev)
+            wnodes = self.hold(wp.empty(wide_info[0], dtype=K.Bvh4Node, device=dev))
             launch("collapse", K.copy_wnodes, wide_info[0], [wtmp, wnodes])
             del wtmp, scratch, height
             self.arrays["wide_nodes"] = wnodes

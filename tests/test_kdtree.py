@@ -6,6 +6,7 @@ import pytest
 import warp as wp
 
 import warp_accel as wa
+from warp_accel.params import BudgetError
 from warp_accel.scenes.procedural import make_scene
 from warp_accel.kernels import kdtree as K
 from warp_accel.kernels.geometry import Hit  # noqa: F401  (the user kernel's return type)
@@ -148,6 +149,27 @@ def test_parameters_are_checked(soup):
         wa.build(soup, "kdtree", leaf_cost=-0.5)
     with pytest.raises(TypeError):
         wa.build(soup, "kdtree", no_such_param=1)
+
+
+def test_memory_budget_forces_leaves_within_it(soup):
+    """Between the root level's estimate and the unconstrained peak the build stops splitting where the
+    next level would not fit (stats say so), stays within the budget and is still exact."""
+    full = build_cached(soup, "kdtree")
+    est, peak = full.build_bytes_estimate(), full.stats["peak_live_bytes"]
+    assert full.stats["stopped_by"] != "max_memory_bytes" and est < peak
+    budget = (est + peak) // 2
+    tight = wa.build(soup, "kdtree", max_memory_bytes=budget)
+    assert tight.stats["stopped_by"] == "max_memory_bytes"
+    assert tight.stats["peak_live_bytes"] <= budget and tight.stats["nodes"] < full.stats["nodes"]
+    o, d = aimed_and_random_rays(soup, np.random.default_rng(5), 2000)
+    ref = build_cached(soup, "brute_force").trace(o, d)
+    cmp = wa.compare(tight.trace(o, d), ref, soup, o, d)
+    assert cmp.ours_wrong == 0, cmp
+    # the root level is the least it needs: at its estimate it builds (one leaf, at worst), below it refuses
+    least = wa.build(soup, "kdtree", max_memory_bytes=est)
+    assert least.stats["peak_live_bytes"] <= est
+    with pytest.raises(BudgetError, match="max_memory_bytes"):
+        wa.build(soup, "kdtree", max_memory_bytes=est - 1)
 
 
 def test_morton_order_and_leaf_lists(soup):

@@ -73,7 +73,7 @@ def test_budget_refusal_is_one_exception_for_every_kind(kind):
 
 
 # the kinds whose builds allocate through Accel.alloc, which counts every array until it is collected
-PEAK_TRACKED = ["two_level_grid", "irregular_grid", "bvh"]
+PEAK_TRACKED = ["two_level_grid", "irregular_grid", "bvh"]  # the kd-tree makes leaves instead: test_kdtree
 
 
 @pytest.mark.parametrize("kind", PEAK_TRACKED)

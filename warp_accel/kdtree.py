@@ -19,6 +19,12 @@ _BUILD_BYTES_PER_REF = 4 + 4 + 24 + 4 * 4 + 8 + 24 + 4
 _BUILD_BYTES_PER_NODE = 24 + 8 + 24 + 4 + 8 + 24 + 8 + 8
 
 
+def _final_bytes(nodes: int, refs: int) -> int:
+    """The assembly and depth-first layout of the kept tree: node words, sizes, positions, pairs and
+    the permuted copy per node; leaf references and their reordered copy."""
+    return 28 * nodes + 8 * refs
+
+
 def _scalar(a, i):
     return int(a[i : i + 1].numpy()[0])
 
@@ -71,7 +77,9 @@ class KdTreeAccel(Accel):
                           "their boxes", "bool"),
             "traversal": Param("stack", "near/far with a stack, or the stackless kd-restart", "str",
                                choices=tuple(sorted(TRAVERSALS))),
-            "max_memory_bytes": Param(2**32, "the build's peak, checked before each level allocates", "bytes"),
+            "max_memory_bytes": Param(2**32, "the arrays the build holds at once: the root level is checked before "
+                                      "building; a deeper level is built only where it and the final assembly "
+                                      "fit, else its nodes become leaves (stats['stopped_by'])", "bytes"),
         }
 
     @classmethod
@@ -93,12 +101,17 @@ class KdTreeAccel(Accel):
         super()._check_params()
         p = self.param
         m = p("max_memory_bytes")
-        # worst case the limits allow: every level at max_ref_factor references per triangle
+        # up front: the root level (scene and Morton-ordered copies, one reference per triangle, a
+        # one-leaf tree); each later level is built only while the build's live arrays, that level
+        # and the final assembly fit, else the remaining nodes become leaves (stats["stopped_by"])
+        check_budget("kdtree", self.build_bytes_estimate(), m, "the root level (estimated)")
+
+    def build_bytes_estimate(self) -> int:
+        """Bytes the root level holds: the vertices and their Morton-ordered copy (and the fast test's
+        precomputed copy), Morton keys and ids, one reference per triangle with its level arrays."""
         n = self.scene.num_triangles
-        max_refs = int(p("max_ref_factor") * n)
-        worst = 36 * n + max_refs * _BUILD_BYTES_PER_REF + 2 * max_refs * _BUILD_BYTES_PER_NODE
-        check_budget("kdtree", worst, m, f"the worst case max_ref_factor={p('max_ref_factor')} allows for {n} "
-                     f"triangles", lower="max_ref_factor")
+        copies = 3 if self.triangle_test == "fast" else 2
+        return n * (36 * copies + 16 + 4 + _BUILD_BYTES_PER_REF) + _final_bytes(1, n) + _BUILD_BYTES_PER_NODE
 
     def _modules(self):
         return [K]
@@ -115,7 +128,7 @@ class KdTreeAccel(Accel):
 
         tris = K.Triangles()
         if self.triangle_test == "fast":
-            data = wp.empty_like(verts)
+            data = self.alloc(verts.shape[0], wp.vec3, "fast triangle data")
             wp.launch(precompute_fast, self.scene.num_triangles, [verts, data], device=self.device)
             tris.data, tris.fast = data, 1
         else:
@@ -126,7 +139,7 @@ class KdTreeAccel(Accel):
     def _build(self):
         dev = self.device
         n = self.scene.num_triangles
-        verts = self.scene.tri_verts_array(dev)
+        verts = self.hold(self.scene.tri_verts_array(dev))
         p = self.param
         nb = p("bins")
         max_depth = self.max_depth()
@@ -138,10 +151,10 @@ class KdTreeAccel(Accel):
                 fn()
 
         big = 3.0e38
-        nd_lo = wp.full(1, wp.vec3(big, big, big), dtype=wp.vec3, device=dev)
-        nd_hi = wp.full(1, wp.vec3(-big, -big, -big), dtype=wp.vec3, device=dev)
-        refs = wp.empty(n, dtype=int, device=dev)
-        ref_node = wp.empty(n, dtype=int, device=dev)
+        nd_lo = self.alloc(1, wp.vec3, "kd-tree build", fill=wp.vec3(big, big, big))
+        nd_hi = self.alloc(1, wp.vec3, "kd-tree build", fill=wp.vec3(-big, -big, -big))
+        refs = self.alloc(n, int, "kd-tree build")
+        ref_node = self.alloc(n, int, "kd-tree build")
 
         def root():
             wp.launch(K.scene_bounds, 3 * n, [verts, nd_lo, nd_hi], device=dev)
@@ -151,9 +164,9 @@ class KdTreeAccel(Accel):
 
         # triangles stored in Morton order of their centroids: leaves near in space test triangles near
         # in memory (measured ~8% on the 69K-triangle bunny); tri_ids maps hits back to scene order
-        codes = wp.empty(2 * max(n, 1), dtype=int, device=dev)
-        tri_ids = wp.empty(2 * max(n, 1), dtype=int, device=dev)
-        sorted_verts = wp.empty(3 * n, dtype=wp.vec3, device=dev)
+        codes = self.alloc(2 * max(n, 1), int, "kd-tree build")
+        tri_ids = self.alloc(2 * max(n, 1), int, "kd-tree build")
+        sorted_verts = self.alloc(3 * n, wp.vec3, "kd-tree build")
 
         def morton():
             wp.launch(K.morton_codes, n, [verts, nd_lo, nd_hi, codes, tri_ids], device=dev)
@@ -161,13 +174,14 @@ class KdTreeAccel(Accel):
             wp.launch(K.gather_tris, n, [verts, tri_ids, sorted_verts], device=dev)
 
         timed("morton", morton)
-        ids = wp.empty(max(n, 1), dtype=int, device=dev)
+        ids = self.alloc(max(n, 1), int, "kd-tree build")
         wp.copy(ids, tri_ids, count=n)
         tri_ids = ids
+        codes = None  # the Morton keys go
         verts = sorted_verts
         tris = self._triangles(verts)
-        nd_start = wp.zeros(1, dtype=int, device=dev)
-        nd_count = wp.full(1, n, dtype=int, device=dev)
+        nd_start = self.alloc(1, int, "kd-tree build", fill=0)
+        nd_count = self.alloc(1, int, "kd-tree build", fill=n)
         root_lo = nd_lo.numpy()[0]
         root_hi = nd_hi.numpy()[0]
         ext = (root_hi.astype(np.float64) - root_lo)
@@ -191,18 +205,18 @@ class KdTreeAccel(Accel):
         m, r = 1, n
         node_total, leaf_total, depth = 0, 0, 0
         stopped_by = None
-        ref_lo = wp.empty(r, dtype=wp.vec3, device=dev)  # then each level's from emit_refs
-        ref_hi = wp.empty(r, dtype=wp.vec3, device=dev)
+        ref_lo = self.alloc(r, wp.vec3, "kd-tree build")  # then each level's from emit_refs
+        ref_hi = self.alloc(r, wp.vec3, "kd-tree build")
         have_prev = 0
         while m > 0:
-            tight_lo = wp.full(m, wp.vec3(big, big, big), dtype=wp.vec3, device=dev)
-            tight_hi = wp.full(m, wp.vec3(-big, -big, -big), dtype=wp.vec3, device=dev)
+            tight_lo = self.alloc(m, wp.vec3, "kd-tree build", fill=wp.vec3(big, big, big))
+            tight_hi = self.alloc(m, wp.vec3, "kd-tree build", fill=wp.vec3(-big, -big, -big))
             timed("bounds", lambda: wp.launch(
                 K.ref_bounds, r, [verts, refs, ref_node, nd_lo, nd_hi, ref_lo, ref_hi, tight_lo, tight_hi,
                                  int(p("clip")), have_prev], device=dev))
 
-            need = wp.zeros(m + 1, dtype=int, device=dev)
-            bin_slot = wp.empty(m + 1, dtype=int, device=dev)
+            need = self.alloc(m + 1, int, "kd-tree build", fill=0)
+            bin_slot = self.alloc(m + 1, int, "kd-tree build")
 
             def slots():
                 wp.launch(K.bin_flags, m, [nd_count, need], device=dev)
@@ -210,12 +224,12 @@ class KdTreeAccel(Accel):
 
             timed("scan", slots)
             n_slots = _scalar(bin_slot, m)
-            bins = wp.zeros(max(1, n_slots * 6 * nb), dtype=int, device=dev)
+            bins = self.alloc(max(1, n_slots * 6 * nb), int, "kd-tree build", fill=0)
             timed("bins", lambda: wp.launch(
                 K.bin_events, r, [ref_node, ref_lo, ref_hi, nd_lo, nd_hi, nd_count, bin_slot, nb, bins], device=dev))
 
-            axis = wp.empty(m, dtype=int, device=dev)
-            words = wp.zeros(2 * m, dtype=int, device=dev)
+            axis = self.alloc(m, int, "kd-tree build")
+            words = self.alloc(2 * m, int, "kd-tree build", fill=0)
             words_f = words.view(float)
             force = 0
             while True:
@@ -227,19 +241,19 @@ class KdTreeAccel(Accel):
                         float(area_scale), axis, words_f],
                         device=dev),
                     wp.launch(K.tag_axis, m, [axis, words], device=dev)))
-                flag_l = wp.empty(r, dtype=int, device=dev)
-                flag_r = wp.empty(r, dtype=int, device=dev)
-                cnt_l = wp.zeros(m, dtype=int, device=dev)
-                cnt_r = wp.zeros(m, dtype=int, device=dev)
+                flag_l = self.alloc(r, int, "kd-tree build")
+                flag_r = self.alloc(r, int, "kd-tree build")
+                cnt_l = self.alloc(m, int, "kd-tree build", fill=0)
+                cnt_r = self.alloc(m, int, "kd-tree build", fill=0)
                 timed("classify", lambda: wp.launch(K.classify, r, [
                     verts, refs, ref_node, ref_lo, ref_hi, nd_lo, nd_hi, axis, words_f,
                     flag_l, flag_r, cnt_l, cnt_r], device=dev))
-                child_refs = wp.zeros(m + 1, dtype=int, device=dev)
-                leaf_refs = wp.zeros(m + 1, dtype=int, device=dev)
-                child_nodes = wp.zeros(m + 1, dtype=int, device=dev)
-                ref_off = wp.empty(m + 1, dtype=int, device=dev)
-                leaf_off = wp.empty(m + 1, dtype=int, device=dev)
-                child_off = wp.empty(m + 1, dtype=int, device=dev)
+                child_refs = self.alloc(m + 1, int, "kd-tree build", fill=0)
+                leaf_refs = self.alloc(m + 1, int, "kd-tree build", fill=0)
+                child_nodes = self.alloc(m + 1, int, "kd-tree build", fill=0)
+                ref_off = self.alloc(m + 1, int, "kd-tree build")
+                leaf_off = self.alloc(m + 1, int, "kd-tree build")
+                child_off = self.alloc(m + 1, int, "kd-tree build")
 
                 def alloc():
                     wp.launch(K.node_alloc, m, [axis, nd_count, cnt_l, cnt_r, child_refs, leaf_refs, child_nodes],
@@ -250,32 +264,34 @@ class KdTreeAccel(Accel):
 
                 timed("scan", alloc)
                 new_r, leaf_r, new_m = _scalar(ref_off, m), _scalar(leaf_off, m), _scalar(child_off, m)
-                # bounds: references (leaf entries so far + live ones never shrink) and memory
-                held = 8 * (node_total + m) + 4 * (leaf_total + leaf_r) + 36 * n
-                need_bytes = held + new_r * _BUILD_BYTES_PER_REF + new_m * _BUILD_BYTES_PER_NODE
+                # bounds: references (leaf entries so far + live ones never shrink) and memory: what the
+                # build holds, the next level's arrays and the final assembly of all that is kept
+                need_bytes = (self._live_bytes + 8 * r + 4 * leaf_r + new_r * _BUILD_BYTES_PER_REF
+                              + new_m * _BUILD_BYTES_PER_NODE + _final_bytes(node_total + m + new_m,
+                                                                            leaf_total + leaf_r + new_r))
                 if force == 0 and new_r > 0 and (leaf_total + leaf_r + new_r > max_refs or need_bytes > mem_limit):
                     stopped_by = "max_ref_factor" if leaf_total + leaf_r + new_r > max_refs else "max_memory_bytes"
                     force = 1
                     continue
                 break
 
-            scan_l = wp.empty(r, dtype=int, device=dev)
-            scan_r = wp.empty(r, dtype=int, device=dev)
+            scan_l = self.alloc(r, int, "kd-tree build")
+            scan_r = self.alloc(r, int, "kd-tree build")
 
             def scans():
                 wp.utils.array_scan(flag_l, scan_l, inclusive=False)
                 wp.utils.array_scan(flag_r, scan_r, inclusive=False)
 
             timed("scan", scans)
-            next_lo = wp.empty(max(new_m, 1), dtype=wp.vec3, device=dev)
-            next_hi = wp.empty(max(new_m, 1), dtype=wp.vec3, device=dev)
-            next_start = wp.empty(max(new_m, 1), dtype=int, device=dev)
-            next_count = wp.empty(max(new_m, 1), dtype=int, device=dev)
-            next_refs = wp.empty(max(new_r, 1), dtype=int, device=dev)
-            next_node = wp.empty(max(new_r, 1), dtype=int, device=dev)
-            leaf_prims = wp.empty(max(leaf_r, 1), dtype=int, device=dev)
-            next_ref_lo = wp.empty(max(new_r, 1), dtype=wp.vec3, device=dev)
-            next_ref_hi = wp.empty(max(new_r, 1), dtype=wp.vec3, device=dev)
+            next_lo = self.alloc(max(new_m, 1), wp.vec3, "kd-tree build")
+            next_hi = self.alloc(max(new_m, 1), wp.vec3, "kd-tree build")
+            next_start = self.alloc(max(new_m, 1), int, "kd-tree build")
+            next_count = self.alloc(max(new_m, 1), int, "kd-tree build")
+            next_refs = self.alloc(max(new_r, 1), int, "kd-tree build")
+            next_node = self.alloc(max(new_r, 1), int, "kd-tree build")
+            leaf_prims = self.alloc(max(leaf_r, 1), int, "kd-tree build")
+            next_ref_lo = self.alloc(max(new_r, 1), wp.vec3, "kd-tree build")
+            next_ref_hi = self.alloc(max(new_r, 1), wp.vec3, "kd-tree build")
 
             def emit():
                 wp.launch(K.emit_nodes, m, [
@@ -298,35 +314,37 @@ class KdTreeAccel(Accel):
             ref_lo, ref_hi, have_prev = next_ref_lo, next_ref_hi, 1
 
         # one contiguous node array (breadth-first, as emitted) and one leaf primitive list
-        all_words = wp.empty(2 * node_total, dtype=int, device=dev)
-        prims = wp.empty(max(leaf_total, 1), dtype=int, device=dev)
+        all_words = self.alloc(2 * node_total, int, "kd-tree build")
+        prims = self.alloc(max(leaf_total, 1), int, "kd-tree build")
 
         def assemble():
             concat_into(all_words, [(w, w.shape[0]) for w in level_words])
             concat_into(prims, level_prims)
 
         timed("assemble", assemble)
+        bases = np.cumsum([0] + [w.shape[0] // 2 for w in level_words])
+        # the level lists and the last level's arrays go (closures above name them: rebound, not deleted)
+        level_words = level_prims = refs = ref_node = ref_lo = ref_hi = nd_lo = nd_hi = nd_start = nd_count = None
 
         # depth-first layout of the sibling pairs (breadth-first order scatters a ray's path)
         def layout():
-            size = wp.empty(node_total, dtype=int, device=dev)
-            pos = wp.zeros(node_total, dtype=int, device=dev)
-            pair = wp.empty(node_total, dtype=int, device=dev)
-            bases = np.cumsum([0] + [w.shape[0] // 2 for w in level_words])
-            for lv in reversed(range(len(level_words))):
+            size = self.alloc(node_total, int, "kd-tree build")
+            pos = self.alloc(node_total, int, "kd-tree build", fill=0)
+            pair = self.alloc(node_total, int, "kd-tree build")
+            for lv in reversed(range(len(bases) - 1)):
                 wp.launch(K.subtree_sizes, int(bases[lv + 1] - bases[lv]), [all_words, int(bases[lv]), size], device=dev)
             pair.fill_(1)  # root's children at 1, 2 (only entry 0 is read before it is written)
-            for lv in range(len(level_words)):
+            for lv in range(len(bases) - 1):
                 wp.launch(K.dfs_positions, int(bases[lv + 1] - bases[lv]), [all_words, int(bases[lv]), size, pos, pair],
                           device=dev)
-            out = wp.empty_like(all_words)
+            out = self.alloc(all_words.shape[0], int, "kd-tree nodes")
             wp.launch(K.permute_nodes, node_total, [all_words, pos, pair, out], device=dev)
             return out
 
         def leaf_order(words, prims):
-            size = wp.empty(node_total, dtype=int, device=dev)
-            off = wp.empty(node_total, dtype=int, device=dev)
-            out = wp.empty_like(prims)
+            size = self.alloc(node_total, int, "kd-tree build")
+            off = self.alloc(node_total, int, "kd-tree build")
+            out = self.alloc(prims.shape[0], int, "leaf references")
             wp.launch(K.leaf_sizes, node_total, [words, size], device=dev)
             wp.utils.array_scan(size, off, inclusive=False)
             wp.launch(K.reorder_prims, node_total, [words, off, prims, out], device=dev)

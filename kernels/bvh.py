@@ -24,8 +24,8 @@ from typing import Any
 
 import warp as wp
 
-from .geometry import (BOX_SLACK_REL, INF, SLAB_PAD, Hit, Ray, Triangles, box_abs_max, clip_slab, empty_hit, make_ray,
-                       ray_box, ray_valid, test_prim, with_box_slack)
+from .geometry import (BOX_SLACK_REL, INF, SLAB_PAD, Hit, Ray, Triangles, box_abs_max, clip_slab, dominant_axis,
+                       empty_hit, make_ray, ray_box, ray_valid, test_prim, with_box_slack)
 
 # no gradients through a build or a query: skip the backward kernels (compile time)
 wp.set_module_options({"enable_backward": False})
@@ -325,20 +325,27 @@ def bin_count(c: int, nbins: int) -> int:
 
 
 @wp.func
-def bin_setup(c: int, nbins: int, clo: wp.vec3, chi: wp.vec3):
-    """(bins, per-axis scale) of a node with c primitives."""
+def bin_setup(c: int, nbins: int, clo: wp.vec3, chi: wp.vec3, bin_axes: int):
+    """(bins, per-axis scale) of a node with c primitives. bin_axes 1: only the axis of the largest
+    centroid extent is binned (Wald 2007): the others get scale 0, which the binning and the sweep
+    skip (as they skip an axis whose centroids all lie on one plane)."""
     nb = bin_count(c, nbins)
     scale = wp.vec3(bin_scale(clo[0], chi[0], nb), bin_scale(clo[1], chi[1], nb), bin_scale(clo[2], chi[2], nb))
+    if bin_axes == 1:
+        k = dominant_axis(chi - clo)
+        scale = wp.vec3(wp.where(k == 0, scale[0], 0.0), wp.where(k == 1, scale[1], 0.0),
+                        wp.where(k == 2, scale[2], 0.0))
     return nb, scale
 
 
 @wp.func
-def eval_range(kc: int, s: int, c: int, nbins: int, clo: wp.vec3, chi: wp.vec3, slo: wp.array(dtype=wp.vec3),
+def eval_range(kc: int, s: int, c: int, nbins: int, bin_axes: int, clo: wp.vec3, chi: wp.vec3,
+               slo: wp.array(dtype=wp.vec3),
                shi: wp.array(dtype=wp.vec3), e_cost: wp.array(dtype=float), e_axis: wp.array(dtype=int),
                e_nleft: wp.array(dtype=int), e_bin: wp.array(dtype=int), e_box: wp.array(dtype=wp.vec3)):
-    """Bins the slots [s, s + c) on all three axes in one pass, then sweeps them."""
+    """Bins the slots [s, s + c) on the binned axes in one pass, then sweeps them."""
     inf3 = wp.vec3(INF, INF, INF)
-    st = bin_setup(c, nbins, clo, chi)
+    st = bin_setup(c, nbins, clo, chi, bin_axes)
     nb = st[0]
     scale = st[1]
     cnt = BinI3()
@@ -352,10 +359,11 @@ def eval_range(kc: int, s: int, c: int, nbins: int, clo: wp.vec3, chi: wp.vec3, 
         hi = shi[p]
         ce = centroid(lo, hi)
         for a in range(3):
-            b = a * nb + bin_of(ce[a], clo[a], scale[a], nb)
-            cnt[b] = cnt[b] + 1
-            blo[b] = vmin(blo[b], lo)
-            bhi[b] = vmax(bhi[b], hi)
+            if scale[a] != 0.0:  # the sweep skips the other axes
+                b = a * nb + bin_of(ce[a], clo[a], scale[a], nb)
+                cnt[b] = cnt[b] + 1
+                blo[b] = vmin(blo[b], lo)
+                bhi[b] = vmax(bhi[b], hi)
     sweep_bins(kc, cnt, blo, bhi, 0, nb, scale, e_cost, e_axis, e_nleft, e_bin, e_box)
 
 
@@ -372,7 +380,7 @@ def no_split(kc: int, e_cost: wp.array(dtype=float), e_axis: wp.array(dtype=int)
 
 
 @wp.kernel
-def eval_binned(lb: int, nbins: int, max_leaf: int, cost_ratio: float, n_start: wp.array(dtype=int),
+def eval_binned(lb: int, nbins: int, bin_axes: int, max_leaf: int, cost_ratio: float, n_start: wp.array(dtype=int),
                 n_count: wp.array(dtype=int), n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3),
                 slo: wp.array(dtype=wp.vec3), shi: wp.array(dtype=wp.vec3), e_cost: wp.array(dtype=float),
                 e_axis: wp.array(dtype=int), e_nleft: wp.array(dtype=int), e_bin: wp.array(dtype=int),
@@ -383,7 +391,8 @@ def eval_binned(lb: int, nbins: int, max_leaf: int, cost_ratio: float, n_start: 
     n = lb + k
     c = n_count[n]
     if needs_eval(c, max_leaf, cost_ratio):
-        eval_range(k, n_start[n], c, nbins, n_clo[n], n_chi[n], slo, shi, e_cost, e_axis, e_nleft, e_bin, e_box)
+        eval_range(k, n_start[n], c, nbins, bin_axes, n_clo[n], n_chi[n], slo, shi, e_cost, e_axis, e_nleft, e_bin,
+                   e_box)
     else:
         no_split(k, e_cost, e_axis, e_nleft, e_bin, e_box)
 
@@ -825,7 +834,7 @@ def scatter_sides(lb: int, base: int, nbins: int, nslices: int, inline_side: int
 
 
 @wp.kernel
-def partition_binned(lb: int, nbins: int, max_leaf: int, cost_ratio: float, n_start: wp.array(dtype=int),
+def partition_binned(lb: int, nbins: int, bin_axes: int, max_leaf: int, cost_ratio: float, n_start: wp.array(dtype=int),
                      n_count: wp.array(dtype=int), n_child: wp.array(dtype=int), n_lo: wp.array(dtype=wp.vec3),
                      n_hi: wp.array(dtype=wp.vec3), n_clo: wp.array(dtype=wp.vec3), n_chi: wp.array(dtype=wp.vec3),
                      s_rule: wp.array(dtype=int), s_axis: wp.array(dtype=int), s_nleft: wp.array(dtype=int),
@@ -855,8 +864,8 @@ def partition_binned(lb: int, nbins: int, max_leaf: int, cost_ratio: float, n_st
     need1 = needs_eval(c - nl, max_leaf, cost_ratio) and rule != RULE_HALVE
     clo0 = n_clo[left]
     clo1 = n_clo[left + 1]
-    st0 = bin_setup(nl, nbins, clo0, n_chi[left])
-    st1 = bin_setup(c - nl, nbins, clo1, n_chi[left + 1])
+    st0 = bin_setup(nl, nbins, clo0, n_chi[left], bin_axes)
+    st1 = bin_setup(c - nl, nbins, clo1, n_chi[left + 1], bin_axes)
     nb0 = st0[0]
     nb1 = st1[0]
     sc0 = st0[1]
@@ -893,23 +902,26 @@ def partition_binned(lb: int, nbins: int, max_leaf: int, cost_ratio: float, n_st
         out_hi[q] = hi
         if go_left and need0:
             for a in range(3):
-                b = a * nb0 + bin_of(ce[a], clo0[a], sc0[a], nb0)
-                cnt0[b] = cnt0[b] + 1
-                blo0[b] = vmin(blo0[b], lo)
-                bhi0[b] = vmax(bhi0[b], hi)
+                if sc0[a] != 0.0:  # the sweep skips the other axes
+                    b = a * nb0 + bin_of(ce[a], clo0[a], sc0[a], nb0)
+                    cnt0[b] = cnt0[b] + 1
+                    blo0[b] = vmin(blo0[b], lo)
+                    bhi0[b] = vmax(bhi0[b], hi)
         elif not go_left and need1:
             for a in range(3):
-                b = a * nb1 + bin_of(ce[a], clo1[a], sc1[a], nb1)
-                cnt1[b] = cnt1[b] + 1
-                blo1[b] = vmin(blo1[b], lo)
-                bhi1[b] = vmax(bhi1[b], hi)
+                if sc1[a] != 0.0:
+                    b = a * nb1 + bin_of(ce[a], clo1[a], sc1[a], nb1)
+                    cnt1[b] = cnt1[b] + 1
+                    blo1[b] = vmin(blo1[b], lo)
+                    bhi1[b] = vmax(bhi1[b], hi)
     if rule == RULE_HALVE:
         # the fallback: exact child bounds first, then a second pass evaluates the children
         halve_child_bounds(left, n_start, n_count, out_lo, out_hi, n_lo, n_hi, n_clo, n_chi)
         for j in range(2):
             cj = n_count[left + j]
             if needs_eval(cj, max_leaf, cost_ratio):
-                eval_range(kc + j, n_start[left + j], cj, nbins, n_clo[left + j], n_chi[left + j], out_lo, out_hi,
+                eval_range(kc + j, n_start[left + j], cj, nbins, bin_axes, n_clo[left + j], n_chi[left + j], out_lo,
+                           out_hi,
                            e_cost, e_axis, e_nleft, e_bin, e_box)
             else:
                 no_split(kc + j, e_cost, e_axis, e_nleft, e_bin, e_box)

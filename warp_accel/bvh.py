@@ -84,6 +84,8 @@ class BvhAccel(Accel):
             "max_leaf_size": Param(8, "most triangles per binary leaf", "int", lo=1, hi=1 << 16),
             "bins": Param(16, "SAH bins per axis (binned_sah, and sweep_sah below sweep_levels)", "int", lo=2,
                           hi=int(K.MAX_BINS)),
+            "bin_axes": Param(3, "axes binned per node: 3, or 1 (the largest centroid extent only, Wald 2007: "
+                              "about a third of the binning work)", "int", lo=1, hi=3),
             "sweep_levels": Param(64, "sweep_sah: levels that use the exact sweep; deeper ones bin", "int", lo=0,
                                   hi=1 << 16),
             "max_depth": Param(48, "deepest binary level (the traversal stack holds 64)", "int", lo=1,
@@ -99,6 +101,8 @@ class BvhAccel(Accel):
 
     def _check_params(self):
         super()._check_params()
+        if self.param("bin_axes") not in (1, 3):
+            raise ValueError(f"bvh: bin_axes must be 1 or 3, got {self.param('bin_axes')!r}")
         bv = self.param("bounding_volume")
         if bv != "aabb" and self._selected() != ("ordered", "ordered"):
             raise ValueError(f"bvh: bounding_volume={bv!r} has the ordered traversal only; got traversal="
@@ -127,6 +131,7 @@ class BvhAccel(Accel):
         # a reinserted tree on the 4-wide one (tests/test_bvh_builders.py crosses the rest)
         out.append(("ploc-stackless", {"builder": "ploc", "traversal": "stackless"}))
         out.append(("binned_sah-reinsert", {"reinsert_passes": 2}))
+        out.append(("binned_sah-one-axis", {"bin_axes": 1}))
         for bv in BOUNDING_VOLUMES:
             if bv != "aabb":
                 out.append((bv, {"bounding_volume": bv}))
@@ -228,6 +233,7 @@ class BvhAccel(Accel):
         n = self.scene.num_triangles
         builder = self.param("builder")
         nbins = self.param("bins")
+        bin_axes = self.param("bin_axes")
         max_leaf = self.param("max_leaf_size")
         max_depth = self.param("max_depth")
         ratio = float(self.param("cost_ratio"))
@@ -363,7 +369,7 @@ class BvhAccel(Accel):
                                                       shi] + E)
                     bin_rule = 0
                 elif not fused or level == 0:
-                    launch("eval", K.eval_binned, m, [lb, nbins, max_leaf, ratio, A["n_start"], A["n_count"],
+                    launch("eval", K.eval_binned, m, [lb, nbins, bin_axes, max_leaf, ratio, A["n_start"], A["n_count"],
                                                       A["n_clo"], A["n_chi"], slo, shi] + E)
                     bin_rule = 1
                 else:
@@ -395,7 +401,7 @@ class BvhAccel(Accel):
                                                            A["n_clo"], A["n_chi"], s_rule, s_axis, s_nleft, s_bin,
                                                            lists, slo, shi, side])
                 if fused:
-                    replay_nodes("partition", K.partition_binned, m, [lb, nbins, max_leaf, ratio, A["n_start"],
+                    replay_nodes("partition", K.partition_binned, m, [lb, nbins, bin_axes, max_leaf, ratio, A["n_start"],
                                                                       A["n_count"], A["n_child"], A["n_lo"], A["n_hi"],
                                                                       A["n_clo"], A["n_chi"], s_rule, s_axis, s_nleft,
                                                                       s_bin, child_off, lists, slo, shi, other, other_lo,

@@ -386,6 +386,18 @@ def intersect_triangle(tris: Triangles, ray: Ray, prim: int, tmin: float, tmax: 
 
 
 @wp.func
+def tri_vertices64(tris: Triangles, j: int):
+    """Slot j's vertices in float64; the fast layout's (v0, e1, e2) decoded (exact sums in float64)."""
+    a = wp.vec3d(tris.data[3 * j])
+    b = wp.vec3d(tris.data[3 * j + 1])
+    c = wp.vec3d(tris.data[3 * j + 2])
+    if tris.fast != 0:
+        b = a + b
+        c = a + c
+    return a, b, c
+
+
+@wp.func
 def test_prim(tris: Triangles, ray: Ray, prim: int, tmin: float, best: Hit) -> Hit:
     """Tests one primitive on [tmin, best.t) and returns the updated best hit (tests += 1)."""
     r = intersect_triangle(tris, ray, prim, tmin, best.t)

@@ -38,8 +38,8 @@ Why a query that uses the lists is exact (the build is conservative, float64 thr
 import warp as wp
 
 from .bvh import BvhHandle, bvh_closest_hit, bvh_ray, finish, traverse_wide4
-from .geometry import (INF, Hit, Ray, RayBatch, Triangles, dominant_axis, empty_hit, ray_interval, ray_valid,
-                       test_prim)
+from .geometry import (INF, Hit, Ray, RayBatch, dominant_axis, empty_hit, ray_interval, ray_valid, test_prim,
+                       tri_vertices64)
 
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
@@ -62,19 +62,6 @@ class LightBufferHandle:
     near_radius: wp.float64
     o_bound: float  # largest |origin coordinate| for which e holds
     max_list: int  # triangles a query tests from the lists at most; then it walks the BVH
-
-
-@wp.func
-def slot_vertices(tris: Triangles, j: int):
-    """The triangle of slot j as the triangle test sees it, in float64 (the fast layout's v0 + e1,
-    v0 + e2 are exact in float64)."""
-    p0 = wp.vec3d(tris.data[3 * j])
-    p1 = wp.vec3d(tris.data[3 * j + 1])
-    p2 = wp.vec3d(tris.data[3 * j + 2])
-    if tris.fast != 0:
-        p1 = p0 + p1
-        p2 = p0 + p2
-    return p0, p1, p2
 
 
 @wp.func
@@ -173,7 +160,7 @@ def box_distance(p0: wp.vec3d, p1: wp.vec3d, p2: wp.vec3d) -> wp.float64:
 @wp.func
 def tri_margin(lb: LightBufferHandle, j: int, e: wp.float64):
     """(vertices relative to the light, m): m < 0 puts the triangle in the near list."""
-    p0, p1, p2 = slot_vertices(lb.bvh.tris, j)
+    p0, p1, p2 = tri_vertices64(lb.bvh.tris, j)
     p0 = p0 - lb.light
     p1 = p1 - lb.light
     p2 = p2 - lb.light
@@ -189,7 +176,7 @@ def slot_distances(lb: LightBufferHandle, e: wp.float64, near_dist: wp.array(dty
     """Per slot: its box distance from the light less 2 e (every point within e of T is farther),
     rounded down to float32."""
     j = wp.tid()
-    p0, p1, p2 = slot_vertices(lb.bvh.tris, j)
+    p0, p1, p2 = tri_vertices64(lb.bvh.tris, j)
     dist = box_distance(p0 - lb.light, p1 - lb.light, p2 - lb.light) - wp.float64(2.0) * e
     near_dist[j] = float(wp.max(dist, wp.float64(0.0)) * wp.float64(0.999999))
 

@@ -29,7 +29,7 @@ import warp as wp
 from .bvh import (BvhHandle, Bvh4Node, StackI, WStackI, bvh_ray, node_skip, prefetch_child, ray_box4, sort4_desc,
                   two_hit_lanes)
 from .geometry import (INF, Ray, Triangles, direction_scale, intersect_triangle, ray_box, ray_valid,
-                       watertight_edges)
+                       tri_vertices64, watertight_edges)
 
 # no gradients; no FMA contraction in the batch kernels (as the trace kernel: the watertight test's
 # shared-edge argument wants each sheared coordinate rounded the same way in every triangle)
@@ -88,18 +88,6 @@ def finite3(p: wp.vec3) -> bool:
 @wp.func
 def abs_max3(p: wp.vec3) -> float:
     return wp.max(wp.max(wp.abs(p[0]), wp.abs(p[1])), wp.abs(p[2]))
-
-
-@wp.func
-def tri_vertices64(tris: Triangles, j: int):
-    """Slot j's vertices in float64; the fast layout's (v0, e1, e2) decoded (exact sums in float64)."""
-    a = wp.vec3d(tris.data[3 * j])
-    b = wp.vec3d(tris.data[3 * j + 1])
-    c = wp.vec3d(tris.data[3 * j + 2])
-    if tris.fast != 0:
-        b = a + b
-        c = a + c
-    return a, b, c
 
 
 # ---------------------------------------------------------------- point-triangle distance (float64)

@@ -37,8 +37,7 @@ import warp as wp
 
 from .bvh import BvhHandle, bvh_any_hit, bvh_closest_hit, bvh_ray, f32_down, finish
 from .geometry import (BOX_SLACK_REL, HitArrays, RayBatch, direction_scale, dominant_axis, empty_hit, ray_flag,
-                       ray_interval, ray_valid, record_bad_ray, store_hit, test_prim)
-from .light_buffer import slot_vertices
+                       ray_interval, ray_valid, record_bad_ray, store_hit, test_prim, tri_vertices64)
 
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
@@ -205,7 +204,7 @@ def beam_entry(b: Beam, lo: wp.vec3d, hi: wp.vec3d) -> wp.float64:
 
 @wp.func
 def slot_box(h: BvhHandle, s: int):
-    p0, p1, p2 = slot_vertices(h.tris, s)
+    p0, p1, p2 = tri_vertices64(h.tris, s)
     lo = wp.vec3d()
     hi = wp.vec3d()
     for c in range(3):

@@ -3,7 +3,7 @@ precomputation shared by all structures."""
 
 import warp as wp
 
-from .geometry import Hit, Ray, Triangles, empty_hit, make_ray, ray_valid, test_prim
+from .geometry import Hit, Ray, Triangles, empty_hit, ray_queries, ray_valid, test_prim
 
 
 @wp.kernel
@@ -37,11 +37,5 @@ def brute_force_query(h: BruteForce, ray: Ray, tmin: float, tmax: float, any_hit
     return best
 
 
-@wp.func
-def brute_force_closest_hit(h: BruteForce, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return brute_force_query(h, make_ray(o, d), tmin, tmax, 0)
-
-
-@wp.func
-def brute_force_any_hit(h: BruteForce, o: wp.vec3, d: wp.vec3, tmin: float, tmax: float) -> Hit:
-    return brute_force_query(h, make_ray(o, d), tmin, tmax, 1)
+brute_force_closest_hit, brute_force_any_hit, brute_force_closest_prescaled, brute_force_any_prescaled = ray_queries(
+    brute_force_query, BruteForce)

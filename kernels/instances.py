@@ -500,9 +500,10 @@ def instance_queries(handle_type, closest_fn, any_fn):
 
 # the public names exist from import on: the overload for brute-force bottoms
 def _init_public():
-    from .brute_force import BruteForce, brute_force_any_hit, brute_force_closest_hit
+    from .brute_force import BruteForce, brute_force_any_prescaled, brute_force_closest_prescaled
 
-    instance_queries(BruteForce, brute_force_closest_hit, brute_force_any_hit)
+    # the pair brute force's trace_funcs gives (so an Instances over brute force reuses this variant)
+    instance_queries(BruteForce, brute_force_closest_prescaled, brute_force_any_prescaled)
 
 
 _init_public()

@@ -11,6 +11,9 @@ class BruteForceAccel(Accel):
     handle_type = K.BruteForce
     closest_fn = K.brute_force_closest_hit
     any_fn = K.brute_force_any_hit
+    # the trace kernel has scaled the direction already
+    trace_closest_fn = K.brute_force_closest_prescaled
+    trace_any_fn = K.brute_force_any_prescaled
 
     @classmethod
     def schema(cls):

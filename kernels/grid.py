@@ -143,6 +143,28 @@ def tri_cells(verts: wp.array(dtype=wp.vec3), p: int, org: wp.vec3, inv: wp.vec3
     return box_cells(bmin, bmax, org, inv, res)
 
 
+@wp.func
+def tri_cell_count(verts: wp.array(dtype=wp.vec3), p: int, org: wp.vec3, inv: wp.vec3, res: wp.vec3i) -> int:
+    """How many cells tri_cells gives triangle p (its bounding box's, no exact test)."""
+    lo, hi = tri_cells(verts, p, org, inv, res)
+    return (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1) * (hi[2] - lo[2] + 1)
+
+
+@wp.func
+def emit_tri_cells(verts: wp.array(dtype=wp.vec3), p: int, org: wp.vec3, inv: wp.vec3, res: wp.vec3i, o: int,
+                   keys: wp.array(dtype=int), vals: wp.array(dtype=int)) -> int:
+    """Writes (cell key, p) for each of tri_cells' cells from slot o on, x fastest; returns the end slot."""
+    lo, hi = tri_cells(verts, p, org, inv, res)
+    k = o
+    for z in range(lo[2], hi[2] + 1):
+        for y in range(lo[1], hi[1] + 1):
+            for x in range(lo[0], hi[0] + 1):
+                keys[k] = x + res[0] * (y + res[1] * z)
+                vals[k] = p
+                k += 1
+    return k
+
+
 # ---------------------------------------------------------------- exact cell overlaps: (cell, prim) pairs
 @wp.kernel
 def count_refs(

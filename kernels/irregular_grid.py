@@ -19,7 +19,7 @@ from .geometry import (INF, Hit, Ray, Triangles, empty_hit, grid_box, grid_plane
                        ray_queries, ray_valid, triangle_box_overlap)
 from .grid import (FatAxis, all_triangles, cleary_resolution, fat_block_next, fat_drop_rears, fat_enter, fat_front_time,
                    fat_hold, fat_next_event, fat_radius, fat_rear_time, fat_unpend, fat_walk_start, sweep_too_wide,
-                   refs_hit, tri_bounds, tri_cells, walk_result, walk_start)
+                   emit_tri_cells, refs_hit, tri_bounds, tri_cell_count, walk_result, walk_start)
 
 
 @wp.struct
@@ -135,8 +135,7 @@ def index_range(x: float, lo_bound: int, hi_bound: int) -> int:
 def k_top_count(verts: wp.array(dtype=wp.vec3), bmin: wp.vec3, top_scale: wp.vec3, dims: wp.vec3i,
                 counts: wp.array(dtype=int)):
     p = wp.tid()
-    rl, rh = tri_cells(verts, p, bmin, top_scale, dims)
-    counts[p] = (rh[0] - rl[0] + 1) * (rh[1] - rl[1] + 1) * (rh[2] - rl[2] + 1)
+    counts[p] = tri_cell_count(verts, p, bmin, top_scale, dims)
 
 
 @wp.kernel
@@ -145,16 +144,9 @@ def k_top_emit(verts: wp.array(dtype=wp.vec3), bmin: wp.vec3, top_scale: wp.vec3
                cell_count: wp.array(dtype=int)):
     # one thread per triangle: on the CPU a launch is one thread, so balancing buys nothing
     p = wp.tid()
-    rl, rh = tri_cells(verts, p, bmin, top_scale, dims)
-    o = offsets[p]
-    for z in range(rl[2], rh[2] + 1):
-        for y in range(rl[1], rh[1] + 1):
-            for x in range(rl[0], rh[0] + 1):
-                c = x + dims[0] * (y + dims[1] * z)
-                ref_prim[o] = p
-                ref_cell[o] = c
-                wp.atomic_add(cell_count, c, 1)
-                o += 1
+    end = emit_tri_cells(verts, p, bmin, top_scale, dims, offsets[p], ref_cell, ref_prim)
+    for o in range(offsets[p], end):
+        wp.atomic_add(cell_count, ref_cell[o], 1)
 
 
 @wp.kernel

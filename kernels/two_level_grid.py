@@ -12,7 +12,7 @@ import warp as wp
 from .geometry import (Hit, Ray, Triangles, empty_hit, grid_box, grid_plane, ray_box, ray_queries,
                        ray_valid, triangle_box_overlap)
 from .grid import (all_triangles, cleary_resolution, fat_radius, fat_walk_next, fat_walk_start, sweep_too_wide,
-                   refs_hit, tri_cells, walk_result, walk_start)
+                   emit_tri_cells, refs_hit, tri_cell_count, tri_cells, walk_result, walk_start)
 
 LEAF_MAX_RES = wp.constant(255)
 SINGLE_LEAF = wp.constant(1 | (1 << 8) | (1 << 16))  # packed 1x1x1
@@ -56,8 +56,7 @@ def count_top_pairs(
     verts: wp.array(dtype=wp.vec3), org: wp.vec3, inv: wp.vec3, dims: wp.vec3i, counts: wp.array(dtype=int)
 ):
     p = wp.tid()
-    lo, hi = tri_cells(verts, p, org, inv, dims)
-    counts[p] = (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1) * (hi[2] - lo[2] + 1)
+    counts[p] = tri_cell_count(verts, p, org, inv, dims)
 
 
 @wp.kernel
@@ -71,14 +70,7 @@ def emit_top_pairs(
     vals: wp.array(dtype=int),
 ):
     p = wp.tid()
-    lo, hi = tri_cells(verts, p, org, inv, dims)
-    o = offsets[p]
-    for z in range(lo[2], hi[2] + 1):
-        for y in range(lo[1], hi[1] + 1):
-            for x in range(lo[0], hi[0] + 1):
-                keys[o] = x + dims[0] * (y + dims[1] * z)
-                vals[o] = p
-                o += 1
+    emit_tri_cells(verts, p, org, inv, dims, offsets[p], keys, vals)
 
 
 @wp.kernel

@@ -654,9 +654,9 @@ def all_triangles(tris: Triangles, ray: Ray, tmin: float, tmax: float, any_hit: 
 
 @wp.func(inline=True)
 def walk_start(tmax: float):
-    """A grid walk's best hit before any: (best_t, best_u, best_v, best_p) = (tmax: the search bound
-    that each hit shortens, 0, 0, no triangle)."""
-    return tmax, float(0.0), float(0.0), int(-1)
+    """A grid walk's state before any cell: (best_t, best_u, best_v, best_p, cost, tests) = (tmax: the
+    search bound that each hit shortens, 0, 0, no triangle, no cell visited, no triangle tested)."""
+    return tmax, float(0.0), float(0.0), int(-1), int(0), int(0)
 
 
 @wp.func

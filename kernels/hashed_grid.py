@@ -205,9 +205,7 @@ def hashed_grid_query(g: HashedGrid, ray: Ray, tmin: float, tmax: float, any_hit
     if not walking:
         return early
 
-    best_t, best_u, best_v, best_p = walk_start(tmax)
-    cost = int(0)
-    tests = int(0)
+    best_t, best_u, best_v, best_p, cost, tests = walk_start(tmax)
     capped = int(0)
     go = bool(True)
     while go:

@@ -1041,9 +1041,7 @@ def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float
     rgy = rho * gv[1]
     rgz = rho * gv[2]
 
-    best_t, best_u, best_v, best_p = walk_start(tmax)
-    cost = int(0)
-    tests = int(0)
+    best_t, best_u, best_v, best_p, cost, tests = walk_start(tmax)
     tris = grid.tris
     refs = grid.refs
     voxel_map = grid.voxel_map

@@ -215,9 +215,7 @@ def two_level_grid_query(h: TwoLevelGridHandle, ray: Ray, tmin: float, tmax: flo
         return all_triangles(h.tris, ray, tmin, tmax, any_hit)
     w = fat_walk_start(org, cs, ics, h.dims, ray, rho, span[0], wp.vec3i(1, dx, dx * dy), dx + dy + dz + 3)
 
-    best_t, best_u, best_v, best_p = walk_start(tmax)
-    cost = int(0)
-    tests = int(0)
+    best_t, best_u, best_v, best_p, cost, tests = walk_start(tmax)
     tris = h.tris
     refs = h.refs
     offs = h.leaf_offsets

@@ -66,9 +66,7 @@ def make_uniform_grid_query(distance_field: bool):
         if not walking:
             return early
 
-        best_t, best_u, best_v, best_p = walk_start(tmax)
-        cost = int(0)
-        tests = int(0)
+        best_t, best_u, best_v, best_p, cost, tests = walk_start(tmax)
         use_mb = g.mailbox
         mb = mailbox_vec(-1)
         ranges = g.ranges

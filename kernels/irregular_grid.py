@@ -911,9 +911,10 @@ def k_compress(cell_lo: wp.array(dtype=wp.vec4i), cell_hi: wp.array(dtype=wp.vec
 
 
 @wp.func
-def load_cell(grid: IrregularGrid, c: int):
-    """(lo, hi, first, end) of a cell in either encoding."""
-    if grid.compact != 0:
+def load_cell(grid: IrregularGrid, c: int, compact: int):
+    """(lo, hi, first, end) of a cell in the grid's encoding (compact: grid.compact, or the constant a
+    built grid's query compiles in)."""
+    if compact != 0:
         w = grid.cells[c]
         end = grid.cells[c + 1][3]
         lo = wp.vec3i(w[0] & 65535, (w[0] >> 16) & 65535, w[1] & 65535)
@@ -989,224 +990,239 @@ def supercover_axis(a: FatAxis, lo: int, hi: int, v: int, clo: int, chi: int, in
     return r
 
 
-@wp.func
-def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
-    """Conservative traversal (grid.FatWalk over voxels): every voxel of the virtual grid that the
-    ray widened to a cube of half-size rho touches is covered, in the order the cube reaches it:
-    visited (its owning cell tested) or passed inside the expanded box of a tested cell (every
-    triangle overlapping that box is in the cell). Two modes:
-    - hop (the common case): the cube lies in the box of the cell just tested; the next voxel is
-      the one the cube enters when its leading face reaches the nearest box face, provided that it
-      straddles no voxel plane of the other axes there and reaches no other face before it has left
-      the box behind (otherwise the supercover mode takes over at that point);
-    - supercover: the walk's 3D-DDA over voxels with per-axis front and rear voxels, back to hops
-      once the cube lies in one voxel again.
-    A hit only shortens the search (entry times are lower bounds); all planes are integer voxel
-    planes (cell_plane). Sides come from the sign of inv_d, so -0.0 acts like +0.0."""
-    best = empty_hit()
-    if not ray_valid(ray) or not (tmin <= tmax):
-        return best
-    info = grid.info
-    bmin = info.bmin
-    gv = info.g
-    vrx = info.vres[0]
-    vry = info.vres[1]
-    vrz = info.vres[2]
-    rho = fat_radius(ray.o, bmin, info.bmax)
-    fat = wp.vec3(rho, rho, rho)
-    span = ray_box(ray, bmin - fat, info.bmax + fat, tmin, tmax)
-    if not (span[0] <= span[1]):
-        return best
-    # a cube many voxels wide (a small object seen from very far: rho is a fair part of the scene):
-    # every triangle is tested once instead
-    if sweep_too_wide(rho, gv, info.vres, float(grid.num_cells)):
-        return all_triangles(grid.tris, ray, tmin, tmax, any_hit)
-    # voxels are looked up by coordinates: no linear index (stride 0); the loop has its own bound
-    w = fat_walk_start(bmin, info.h, gv, info.vres, ray, rho, span[0], wp.vec3i(0, 0, 0), 0)
-    w.tpend = INF  # supercover mode: INF, or the fast state (see grid.FatWalk)
-    sx = w.x.s
-    sy = w.y.s
-    sz = w.z.s
-    dlx = w.x.dl
-    dly = w.y.dl
-    dlz = w.z.dl
-    # the ray in voxel coordinates (u = og + t * dg) and the cube half-size in voxel units, per axis
-    ogx = (ray.o[0] - bmin[0]) * gv[0]
-    dgx = ray.d[0] * gv[0]
-    ogy = (ray.o[1] - bmin[1]) * gv[1]
-    dgy = ray.d[1] * gv[1]
-    ogz = (ray.o[2] - bmin[2]) * gv[2]
-    dgz = ray.d[2] * gv[2]
-    rgx = rho * gv[0]
-    rgy = rho * gv[1]
-    rgz = rho * gv[2]
+def make_irregular_grid_query(cell_encoding=None):
+    """The traversal with the cell encoding compiled in (1: 16-byte cells, 0: 32-byte) for a built
+    grid, or read from the handle at run time (None: the class-level queries, for any grid)."""
 
-    best_t, best_u, best_v, best_p, cost, tests = walk_start(tmax)
-    tris = grid.tris
-    refs = grid.refs
-    voxel_map = grid.voxel_map
-    lastc = int(-1)  # the cell tested last, and its (expanded) box in voxels
-    clo = wp.vec3i(0, 0, 0)
-    chi = wp.vec3i(0, 0, 0)
-    # hop mode: the cube lies in box [clo, chi) from t0 on (before t0 it also touched the voxel behind
-    # the last crossed face, on axis kh); vis is the voxel to visit next. The start cube straddles
-    # voxel planes (a block of several voxels): the supercover state first
-    hop = not w.multi
-    hopped = hop  # a hop has happened (or starts at once)
-    t0 = float(-INF)
-    kh = int(0)
-    vis = w.cur
-    need_visit = bool(True)
-    done = bool(False)
-    steps = int(0)
-    while steps < grid.max_steps:
-        if need_visit:
-            need_visit = False
-            cell = lastc
-            # outside hops, a voxel in the box of the cell tested last is covered: no look-up
-            inside = vis[0] >= clo[0] and vis[0] < chi[0] and vis[1] >= clo[1] and vis[1] < chi[1]
-            if hop or lastc < 0 or not (inside and vis[2] >= clo[2] and vis[2] < chi[2]):
-                cell = lookup(voxel_map, info, vis)
-                cost += 1
-                if cell < 0:
-                    steps = grid.max_steps  # broken map (see lookup): reported as capped below
+    @wp.func
+    def irregular_grid_query(grid: IrregularGrid, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
+        """Conservative traversal (grid.FatWalk over voxels): every voxel of the virtual grid that the
+        ray widened to a cube of half-size rho touches is covered, in the order the cube reaches it:
+        visited (its owning cell tested) or passed inside the expanded box of a tested cell (every
+        triangle overlapping that box is in the cell). Two modes:
+        - hop (the common case): the cube lies in the box of the cell just tested; the next voxel is
+          the one the cube enters when its leading face reaches the nearest box face, provided that it
+          straddles no voxel plane of the other axes there and reaches no other face before it has left
+          the box behind (otherwise the supercover mode takes over at that point);
+        - supercover: the walk's 3D-DDA over voxels with per-axis front and rear voxels, back to hops
+          once the cube lies in one voxel again.
+        A hit only shortens the search (entry times are lower bounds); all planes are integer voxel
+        planes (cell_plane). Sides come from the sign of inv_d, so -0.0 acts like +0.0."""
+        best = empty_hit()
+        if not ray_valid(ray) or not (tmin <= tmax):
+            return best
+        compact = grid.compact
+        if wp.static(cell_encoding is not None):
+            compact = wp.static(cell_encoding)
+        info = grid.info
+        bmin = info.bmin
+        gv = info.g
+        vrx = info.vres[0]
+        vry = info.vres[1]
+        vrz = info.vres[2]
+        rho = fat_radius(ray.o, bmin, info.bmax)
+        fat = wp.vec3(rho, rho, rho)
+        span = ray_box(ray, bmin - fat, info.bmax + fat, tmin, tmax)
+        if not (span[0] <= span[1]):
+            return best
+        # a cube many voxels wide (a small object seen from very far: rho is a fair part of the scene):
+        # every triangle is tested once instead
+        if sweep_too_wide(rho, gv, info.vres, float(grid.num_cells)):
+            return all_triangles(grid.tris, ray, tmin, tmax, any_hit)
+        # voxels are looked up by coordinates: no linear index (stride 0); the loop has its own bound
+        w = fat_walk_start(bmin, info.h, gv, info.vres, ray, rho, span[0], wp.vec3i(0, 0, 0), 0)
+        w.tpend = INF  # supercover mode: INF, or the fast state (see grid.FatWalk)
+        sx = w.x.s
+        sy = w.y.s
+        sz = w.z.s
+        dlx = w.x.dl
+        dly = w.y.dl
+        dlz = w.z.dl
+        # the ray in voxel coordinates (u = og + t * dg) and the cube half-size in voxel units, per axis
+        ogx = (ray.o[0] - bmin[0]) * gv[0]
+        dgx = ray.d[0] * gv[0]
+        ogy = (ray.o[1] - bmin[1]) * gv[1]
+        dgy = ray.d[1] * gv[1]
+        ogz = (ray.o[2] - bmin[2]) * gv[2]
+        dgz = ray.d[2] * gv[2]
+        rgx = rho * gv[0]
+        rgy = rho * gv[1]
+        rgz = rho * gv[2]
+
+        best_t, best_u, best_v, best_p, cost, tests = walk_start(tmax)
+        tris = grid.tris
+        refs = grid.refs
+        voxel_map = grid.voxel_map
+        lastc = int(-1)  # the cell tested last, and its (expanded) box in voxels
+        clo = wp.vec3i(0, 0, 0)
+        chi = wp.vec3i(0, 0, 0)
+        # hop mode: the cube lies in box [clo, chi) from t0 on (before t0 it also touched the voxel behind
+        # the last crossed face, on axis kh); vis is the voxel to visit next. The start cube straddles
+        # voxel planes (a block of several voxels): the supercover state first
+        hop = not w.multi
+        hopped = hop  # a hop has happened (or starts at once)
+        t0 = float(-INF)
+        kh = int(0)
+        vis = w.cur
+        need_visit = bool(True)
+        done = bool(False)
+        steps = int(0)
+        while steps < grid.max_steps:
+            if need_visit:
+                need_visit = False
+                cell = lastc
+                # outside hops, a voxel in the box of the cell tested last is covered: no look-up
+                inside = vis[0] >= clo[0] and vis[0] < chi[0] and vis[1] >= clo[1] and vis[1] < chi[1]
+                if hop or lastc < 0 or not (inside and vis[2] >= clo[2] and vis[2] < chi[2]):
+                    cell = lookup(voxel_map, info, vis)
+                    cost += 1
+                    if cell < 0:
+                        steps = grid.max_steps  # broken map (see lookup): reported as capped below
+                        break
+                if cell != lastc:
+                    lastc = cell
+                    clo, chi, first, end = load_cell(grid, cell, compact)
+                    best_t, best_u, best_v, best_p, nt, done = refs_hit(tris, refs, first, end, ray, tmin, best_t,
+                                                                        best_u, best_v, best_p, any_hit)
+                    tests += nt
+                    if done:
+                        break
+                if w.multi:
+                    more, cur, c = fat_block_next(w)
+                    if more:
+                        w.cur = cur
+                        vis = cur
+                        need_visit = True
+                        continue
+                    w.multi = False
+            steps += 1
+            if hop:
+                hopped = True
+                # when the cube reaches each face of the box (at the end of the grid: leaves the grid)
+                kx, inx, tbx = box_exit(w.x, clo[0], chi[0])
+                ky, iny, tby = box_exit(w.y, clo[1], chi[1])
+                kz, inz, tbz = box_exit(w.z, clo[2], chi[2])
+                tb = float(INF)
+                kb = int(0)
+                if tbx < tb:
+                    tb = tbx
+                    kb = 0
+                if tby < tb:
+                    tb = tby
+                    kb = 1
+                if tbz < tb:
+                    tb = tbz
+                    kb = 2
+                if best_t <= tb:
                     break
-            if cell != lastc:
-                lastc = cell
-                clo, chi, first, end = load_cell(grid, cell)
-                best_t, best_u, best_v, best_p, nt, done = refs_hit(tris, refs, first, end, ray, tmin, best_t,
-                                                                    best_u, best_v, best_p, any_hit)
-                tests += nt
-                if done:
-                    break
-            if w.multi:
-                more, cur, c = fat_block_next(w)
-                if more:
-                    w.cur = cur
-                    vis = cur
-                    need_visit = True
-                    continue
-                w.multi = False
-        steps += 1
-        if hop:
-            hopped = True
-            # when the cube reaches each face of the box (at the end of the grid: leaves the grid)
-            kx, inx, tbx = box_exit(w.x, clo[0], chi[0])
-            ky, iny, tby = box_exit(w.y, clo[1], chi[1])
-            kz, inz, tbz = box_exit(w.z, clo[2], chi[2])
-            tb = float(INF)
-            kb = int(0)
-            if tbx < tb:
-                tb = tbx
-                kb = 0
-            if tby < tb:
-                tb = tby
-                kb = 1
-            if tbz < tb:
-                tb = tbz
-                kb = 2
-            if best_t <= tb:
-                break
-            if tb > t0:
-                # the cube's voxel range on the other two axes at tb (voxel coordinates +- rho / h)
-                clean = bool(False)
-                nv = vis
-                if kb == 0:
-                    ly, hy = cube_cells(ogy + tb * dgy, rgy, vry)
-                    lz, hz = cube_cells(ogz + tb * dgz, rgz, vrz)
-                    if inx == w.x.last:
-                        # the box reaches the end of the grid: nothing beyond; done unless another
-                        # face comes before the cube has left the grid (then the supercover state)
-                        if tby > tb + dlx and tbz > tb + dlx:
-                            break
+                if tb > t0:
+                    # the cube's voxel range on the other two axes at tb (voxel coordinates +- rho / h)
+                    clean = bool(False)
+                    nv = vis
+                    if kb == 0:
+                        ly, hy = cube_cells(ogy + tb * dgy, rgy, vry)
+                        lz, hz = cube_cells(ogz + tb * dgz, rgz, vrz)
+                        if inx == w.x.last:
+                            # the box reaches the end of the grid: nothing beyond; done unless another
+                            # face comes before the cube has left the grid (then the supercover state)
+                            if tby > tb + dlx and tbz > tb + dlx:
+                                break
+                        else:
+                            clean = ly == hy and lz == hz and tby > tb + dlx and tbz > tb + dlx
+                        nv = wp.vec3i(inx + sx, ly, lz)
+                        t0 = tb + dlx
+                    elif kb == 1:
+                        lx, hx = cube_cells(ogx + tb * dgx, rgx, vrx)
+                        lz, hz = cube_cells(ogz + tb * dgz, rgz, vrz)
+                        if iny == w.y.last:
+                            if tbx > tb + dly and tbz > tb + dly:
+                                break
+                        else:
+                            clean = lx == hx and lz == hz and tbx > tb + dly and tbz > tb + dly
+                        nv = wp.vec3i(lx, iny + sy, lz)
+                        t0 = tb + dly
                     else:
-                        clean = ly == hy and lz == hz and tby > tb + dlx and tbz > tb + dlx
-                    nv = wp.vec3i(inx + sx, ly, lz)
-                    t0 = tb + dlx
-                elif kb == 1:
-                    lx, hx = cube_cells(ogx + tb * dgx, rgx, vrx)
-                    lz, hz = cube_cells(ogz + tb * dgz, rgz, vrz)
-                    if iny == w.y.last:
-                        if tbx > tb + dly and tbz > tb + dly:
-                            break
-                    else:
-                        clean = lx == hx and lz == hz and tbx > tb + dly and tbz > tb + dly
-                    nv = wp.vec3i(lx, iny + sy, lz)
-                    t0 = tb + dly
+                        lx, hx = cube_cells(ogx + tb * dgx, rgx, vrx)
+                        ly, hy = cube_cells(ogy + tb * dgy, rgy, vry)
+                        if inz == w.z.last:
+                            if tbx > tb + dlz and tby > tb + dlz:
+                                break
+                        else:
+                            clean = lx == hx and ly == hy and tbx > tb + dlz and tby > tb + dlz
+                        nv = wp.vec3i(lx, ly, inz + sz)
+                        t0 = tb + dlz
+                    if clean:
+                        # one new voxel; the cube lies in its cell's box once it has left this one
+                        vis = nv
+                        need_visit = True
+                        kh = kb
+                        continue
+                    # several voxels or faces at once: the supercover state just before tb (fronts in
+                    # the box; the voxels up to there are covered)
+                    p2 = ray.o + tb * ray.d
+                    px = (p2[0] - bmin[0]) * gv[0]
+                    py = (p2[1] - bmin[1]) * gv[1]
+                    pz = (p2[2] - bmin[2]) * gv[2]
+                    w.x = supercover_axis(w.x, index_range(px - rgx, 0, vrx - 1), index_range(px + rgx, 0, vrx - 1),
+                                          vis[0], clo[0], chi[0], inx, kb == 0)
+                    w.y = supercover_axis(w.y, index_range(py - rgy, 0, vry - 1), index_range(py + rgy, 0, vry - 1),
+                                          vis[1], clo[1], chi[1], iny, kb == 1)
+                    w.z = supercover_axis(w.z, index_range(pz - rgz, 0, vrz - 1), index_range(pz + rgz, 0, vrz - 1),
+                                          vis[2], clo[2], chi[2], inz, kb == 2)
                 else:
-                    lx, hx = cube_cells(ogx + tb * dgx, rgx, vrx)
-                    ly, hy = cube_cells(ogy + tb * dgy, rgy, vry)
-                    if inz == w.z.last:
-                        if tbx > tb + dlz and tby > tb + dlz:
-                            break
-                    else:
-                        clean = lx == hx and ly == hy and tbx > tb + dlz and tby > tb + dlz
-                    nv = wp.vec3i(lx, ly, inz + sz)
-                    t0 = tb + dlz
-                if clean:
-                    # one new voxel; the cube lies in its cell's box once it has left this one
-                    vis = nv
-                    need_visit = True
-                    kh = kb
-                    continue
-                # several voxels or faces at once: the supercover state just before tb (fronts in
-                # the box; the voxels up to there are covered)
-                p2 = ray.o + tb * ray.d
-                px = (p2[0] - bmin[0]) * gv[0]
-                py = (p2[1] - bmin[1]) * gv[1]
-                pz = (p2[2] - bmin[2]) * gv[2]
-                w.x = supercover_axis(w.x, index_range(px - rgx, 0, vrx - 1), index_range(px + rgx, 0, vrx - 1),
-                                      vis[0], clo[0], chi[0], inx, kb == 0)
-                w.y = supercover_axis(w.y, index_range(py - rgy, 0, vry - 1), index_range(py + rgy, 0, vry - 1),
-                                      vis[1], clo[1], chi[1], iny, kb == 1)
-                w.z = supercover_axis(w.z, index_range(pz - rgz, 0, vrz - 1), index_range(pz + rgz, 0, vrz - 1),
-                                      vis[2], clo[2], chi[2], inz, kb == 2)
-            else:
-                # the next face comes before the cube has left the voxel behind the last one: the
-                # supercover state at the voxel just visited, that voxel behind pending until t0
-                w.x = fat_hold(w.x, vis[0], wp.where(kh == 0, t0, -INF))
-                w.y = fat_hold(w.y, vis[1], wp.where(kh == 1, t0, -INF))
-                w.z = fat_hold(w.z, vis[2], wp.where(kh == 2, t0, -INF))
-                w.x.te = fat_front_time(w.x)
-                w.y.te = fat_front_time(w.y)
-                w.z.te = fat_front_time(w.z)
-            hop = False
-            w.tpend = INF
-            w.multi = False
-            continue
-        # supercover mode: next event, the cube entering a new voxel on the earliest axis
-        k, te = fat_next_event(w)
-        if best_t <= te:
-            break
-        if w.tpend < te:
-            # the cube lies in the single voxel f, visited last: back to hops from tpend on
-            hop = True
-            t0 = w.tpend
-            kh = w.kpend
-            vis = wp.vec3i(w.x.f, w.y.f, w.z.f)
-            continue
-        # (w is rebound only after the last break/continue: Warp would select whole structs there)
-        wd = fat_drop_rears(fat_unpend(w), te)
-        if wd.x.b == wd.x.f and wd.y.b == wd.y.f and wd.z.b == wd.z.f and not hopped:
-            # the start cube straddled voxel planes and now lies in one voxel (all voxels it touched
-            # are visited): hops from here, from the box of that voxel's cell. (After a hop the
-            # fronts may only be covered, not visited: there the fast state below leads back.)
-            hop = True
-            t0 = -INF
-            vis = wp.vec3i(wd.x.f, wd.y.f, wd.z.f)
+                    # the next face comes before the cube has left the voxel behind the last one: the
+                    # supercover state at the voxel just visited, that voxel behind pending until t0
+                    w.x = fat_hold(w.x, vis[0], wp.where(kh == 0, t0, -INF))
+                    w.y = fat_hold(w.y, vis[1], wp.where(kh == 1, t0, -INF))
+                    w.z = fat_hold(w.z, vis[2], wp.where(kh == 2, t0, -INF))
+                    w.x.te = fat_front_time(w.x)
+                    w.y.te = fat_front_time(w.y)
+                    w.z.te = fat_front_time(w.z)
+                hop = False
+                w.tpend = INF
+                w.multi = False
+                continue
+            # supercover mode: next event, the cube entering a new voxel on the earliest axis
+            k, te = fat_next_event(w)
+            if best_t <= te:
+                break
+            if w.tpend < te:
+                # the cube lies in the single voxel f, visited last: back to hops from tpend on
+                hop = True
+                t0 = w.tpend
+                kh = w.kpend
+                vis = wp.vec3i(w.x.f, w.y.f, w.z.f)
+                continue
+            # (w is rebound only after the last break/continue: Warp would select whole structs there)
+            wd = fat_drop_rears(fat_unpend(w), te)
+            if wd.x.b == wd.x.f and wd.y.b == wd.y.f and wd.z.b == wd.z.f and not hopped:
+                # the start cube straddled voxel planes and now lies in one voxel (all voxels it touched
+                # are visited): hops from here, from the box of that voxel's cell. (After a hop the
+                # fronts may only be covered, not visited: there the fast state below leads back.)
+                hop = True
+                t0 = -INF
+                vis = wp.vec3i(wd.x.f, wd.y.f, wd.z.f)
+                need_visit = True
+                w.multi = False
+                continue
+            we, ok = fat_enter(wd, k, te)
+            if not ok:
+                break
+            w = we
+            vis = we.cur
             need_visit = True
-            w.multi = False
-            continue
-        we, ok = fat_enter(wd, k, te)
-        if not ok:
-            break
-        w = we
-        vis = we.cur
-        need_visit = True
 
-    # the walk's guard (never expected, or a broken map) reached: say so
-    return walk_result(best_t, best_u, best_v, best_p, cost, tests, wp.where(steps >= grid.max_steps, 1, 0))
+        # the walk's guard (never expected, or a broken map) reached: say so
+        return walk_result(best_t, best_u, best_v, best_p, cost, tests, wp.where(steps >= grid.max_steps, 1, 0))
 
+
+    return irregular_grid_query
+
+
+irregular_grid_query = make_irregular_grid_query()
 
 # the in-kernel queries: any direction length, and the pair for the trace kernel's prescaled directions
-irregular_grid_closest_hit, irregular_grid_any_hit, irregular_grid_closest_prescaled, irregular_grid_any_prescaled = ray_queries(irregular_grid_query, IrregularGrid)
+irregular_grid_closest_hit, irregular_grid_any_hit, irregular_grid_closest_prescaled, irregular_grid_any_prescaled = \
+    ray_queries(irregular_grid_query, IrregularGrid)
+# a built grid's own: its cell encoding compiled in (compact -> queries)
+QUERIES = {c: ray_queries(make_irregular_grid_query(c), IrregularGrid) for c in (0, 1)}

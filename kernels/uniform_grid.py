@@ -51,9 +51,13 @@ def ranges_from_offsets(offsets: wp.array(dtype=int), ranges: wp.array(dtype=wp.
 
 
 # ---------------------------------------------------------------- traversal
-def make_uniform_grid_query(distance_field: bool):
+def make_uniform_grid_query(distance_field: bool, mailbox=None):
     """The traversal with or without the distance field's jumps, chosen at compile time: a run-time
-    switch cost the plain walk 5-13 % (measured on the bunny, Sponza and the birch)."""
+    switch cost the plain walk 5-13 % (measured on the bunny, Sponza and the birch). ``mailbox``
+    True / False compiles the mailbox in or out; None reads the grid's flag at run time (the
+    class-level queries, for any built grid: the mailbox changes which tests run, never a hit)."""
+    runtime_mailbox = mailbox is None
+    static_mailbox = bool(mailbox)
 
     @wp.func
     def uniform_grid_query(g: UniformGrid, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hit:
@@ -68,6 +72,8 @@ def make_uniform_grid_query(distance_field: bool):
 
         best_t, best_u, best_v, best_p, cost, tests = walk_start(tmax)
         use_mb = g.mailbox
+        if not wp.static(runtime_mailbox):
+            use_mb = wp.static(1 if static_mailbox else 0)
         mb = mailbox_vec(-1)
         ranges = g.ranges
         refs = g.refs
@@ -119,8 +125,10 @@ def make_uniform_grid_query(distance_field: bool):
 uniform_grid_query = make_uniform_grid_query(False)
 
 
-# the in-kernel queries: any direction length, and the pair for the trace kernel's prescaled directions
-# (distance_field -> queries)
-QUERIES = {False: ray_queries(uniform_grid_query, UniformGrid),
-           True: ray_queries(make_uniform_grid_query(True), UniformGrid)}
-uniform_grid_closest_hit, uniform_grid_any_hit, uniform_grid_closest_prescaled, uniform_grid_any_prescaled = QUERIES[False]
+# the in-kernel queries: any direction length, and the pair for the trace kernel's prescaled directions;
+# (distance_field, mailbox) -> the built grid's own, both compiled in
+QUERIES = {(df, mb): ray_queries(make_uniform_grid_query(df, mb), UniformGrid) for df in (False, True)
+           for mb in (False, True)}
+# the class-level ones (any grid: the mailbox flag read at run time)
+uniform_grid_closest_hit, uniform_grid_any_hit, uniform_grid_closest_prescaled, uniform_grid_any_prescaled = \
+    ray_queries(uniform_grid_query, UniformGrid)

@@ -50,6 +50,18 @@ class IrregularGridAccel(Accel):
     trace_closest_fn = K.irregular_grid_closest_prescaled
     trace_any_fn = K.irregular_grid_any_prescaled
 
+    def _compact(self) -> int:
+        # before the build (module preloading) the encoding `compress` asks for; the 32-byte fallback
+        # (a virtual resolution of 65536 or more) is known once built
+        return int(self.handle.compact) if self.handle is not None else int(bool(self.param("compress")))
+
+    def trace_funcs(self):
+        """This grid's traversal, its cell encoding compiled in (K.make_irregular_grid_query)."""
+        return K.QUERIES[self._compact()][2:]
+
+    def query_funcs(self):
+        return K.QUERIES[self._compact()][:2]
+
     @classmethod
     def schema(cls):
         return {

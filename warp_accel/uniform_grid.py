@@ -85,12 +85,16 @@ class UniformGridAccel(Accel):
     closest_fn = K.uniform_grid_closest_hit
     any_fn = K.uniform_grid_any_hit
 
+    def _variant(self):
+        return bool(self.param("distance_field")), bool(self.param("mailbox"))
+
     def trace_funcs(self):
-        """The distance field's jumps compiled in only where it was built (K.make_uniform_grid_query)."""
-        return K.QUERIES[bool(self.param("distance_field"))][2:]
+        """This grid's traversal: the distance field's jumps and the mailbox compiled in only where the
+        build asked for them (K.make_uniform_grid_query)."""
+        return K.QUERIES[self._variant()][2:]
 
     def query_funcs(self):
-        return K.QUERIES[bool(self.param("distance_field"))][:2]
+        return K.QUERIES[self._variant()][:2]
 
     @classmethod
     def schema(cls):

@@ -5,7 +5,7 @@ per lookup of a stored cell and of an empty one (mean, max) over every cell of t
     python bench/hash_probes.py --out docs/hash-probes.md                  # the shared scenes + stadium
     python bench/hash_probes.py --scenes stadium stanford_bunny
 
-MRay/s of the two hashes: bench/benchmark.py --kinds hashed_grid --variants --only hash=multiplicative."""
+MRay/s of the two hashes: bench/benchmark.py --kinds hashed_grid --variants --only hash=fnv1 (the default is multiplicative)."""
 
 import argparse
 import os

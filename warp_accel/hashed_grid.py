@@ -53,8 +53,10 @@ class HashedGridAccel(Accel):
             "max_resolution": Param(4096, "cells per axis at most", "int", lo=1, hi=1 << 20),
             "load_factor": Param(1.0, "stored cells per hash slot at most: 2^k slots, k = ceil(log2(non-empty cells / "
                                  "load_factor))", "number", lo=1.0 / 64, hi=64.0),
-            "hash": Param("fnv1", "cell hash: 'fnv1' (FNV-1 over the coordinates' bytes, xor-folded to k bits) or "
-                          "'multiplicative' (linear cell index x 2^32/phi, top k bits)", "str",
+            # multiplicative: fewer keys compared per lookup than FNV-1 on all 11 shared scenes and 1.38-1.82x
+            # its primary-ray speed (docs/hash-probes.md, docs/benchmark-hash.md)
+            "hash": Param("multiplicative", "cell hash: 'multiplicative' (linear cell index x 2^32/phi, top k bits) "
+                          "or 'fnv1' (FNV-1 over the coordinates' bytes, xor-folded to k bits)", "str",
                           choices=tuple(HASHES)),
             "max_memory_bytes": Param(4 * 2**30, "structure arrays plus the build's temporary buffers, checked "
                                       "before allocating", "bytes"),
@@ -63,7 +65,7 @@ class HashedGridAccel(Accel):
     @classmethod
     def variants(cls):
         """Every option that changes which code runs: the hash function."""
-        return [("default", {}), ("hash=multiplicative", {"hash": "multiplicative"})]
+        return [("default", {}), ("hash=fnv1", {"hash": "fnv1"})]
 
     def planes(self, max_per_axis: int = 64):
         """Cell planes per axis as the traversal computes them (those of the uniform grid)."""

@@ -20,9 +20,11 @@ _BUILD_BYTES_PER_NODE = 24 + 8 + 24 + 4 + 8 + 24 + 8 + 8
 
 
 def _final_bytes(nodes: int, refs: int) -> int:
-    """The assembly and depth-first layout of the kept tree: node words, sizes, positions, pairs and
-    the permuted copy per node; leaf references and their reordered copy."""
-    return 28 * nodes + 8 * refs
+    """The assembly and depth-first layout of the kept tree: per node the level lists' words, the
+    assembled words, sizes, positions, pairs and the permuted copy; per leaf reference the level
+    lists', the assembled and the reordered entries. (The level lists stay until the layout is done:
+    released before it, the kept arrays landed in reused memory and traced 4-5 % slower, measured.)"""
+    return 36 * nodes + 12 * refs
 
 
 def _scalar(a, i):
@@ -323,8 +325,6 @@ class KdTreeAccel(Accel):
 
         timed("assemble", assemble)
         bases = np.cumsum([0] + [w.shape[0] // 2 for w in level_words])
-        # the level lists and the last level's arrays go (closures above name them: rebound, not deleted)
-        level_words = level_prims = refs = ref_node = ref_lo = ref_hi = nd_lo = nd_hi = nd_start = nd_count = None
 
         # depth-first layout of the sibling pairs (breadth-first order scatters a ray's path)
         def layout():
@@ -353,6 +353,8 @@ class KdTreeAccel(Accel):
         with self.timed_pass("layout"):
             all_words = layout()
             prims = leaf_order(all_words, prims)
+        # the level lists and the last level's arrays go (closures above name them: rebound, not deleted)
+        level_words = level_prims = refs = ref_node = ref_lo = ref_hi = nd_lo = nd_hi = nd_start = nd_count = None
 
         h = K.KdTree()
         h.tris = tris

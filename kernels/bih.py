@@ -35,7 +35,7 @@ a kd-tree, the children overlap, so a hit in the near child does not end the sea
 
 import warp as wp
 
-from .geometry import INF, Hit, Ray, Triangles, empty_hit, ray_queries, test_prim
+from .geometry import INF, Hit, Ray, Triangles, ray_queries, test_prim
 from .bvh import longest_axis
 from .kdtree import MAX_STEPS, bin_of, box_area, close_walk, open_walk
 
@@ -385,11 +385,9 @@ def bih_traverse(h: Bih, ray: Ray, tmin: float, tmax: float, any_hit: int) -> Hi
     end the search by itself). As in the kd-tree, a new best hit before the start of the leaf it
     was found in can only be a grazing one whose plane-equation t lies outside its box: from then
     on no interval is cut by t (the result stays brute force's)."""
-    best = empty_hit()
-    tn, tf, inv, pad = open_walk(h.lo, h.hi, h.mag, ray, tmin, tmax)  # the kd-tree's fat planes
+    best, tn, tf, inv, pad = open_walk(h.lo, h.hi, h.mag, ray, tmin, tmax)  # the kd-tree's fat planes
     if not (tn <= tf):
         return best
-    best.t = tmax
     words = h.words
     planes = h.planes
     o = ray.o

@@ -816,9 +816,11 @@ def plane_recips(ray: Ray, delta: float):
 
 @wp.func
 def open_walk(lo: wp.vec3, hi: wp.vec3, mag: float, ray: Ray, tmin: float, tmax: float):
-    """Start of a fat-plane walk (kd-tree, BIH) over the root box lo..hi: (tn, tf, inv, pad), the
-    box's padded interval (empty, not tn <= tf, for an invalid ray or a miss) and plane_recips'
-    reciprocals and per-axis pads."""
+    """Start of a fat-plane walk (kd-tree, BIH) over the root box lo..hi: (best, tn, tf, inv, pad), the
+    walk's best hit before any (a miss, its t the bound tmax once the walk is open), the box's padded
+    interval (empty, not tn <= tf, for an invalid ray or a miss) and plane_recips' reciprocals and
+    per-axis pads."""
+    best = empty_hit()
     tn = float(INF)
     tf = float(-INF)
     inv = ray.inv_d
@@ -830,7 +832,8 @@ def open_walk(lo: wp.vec3, hi: wp.vec3, mag: float, ray: Ray, tmin: float, tmax:
             tn = r[0]
             tf = r[1]
             inv, pad = plane_recips(ray, delta)
-    return tn, tf, inv, pad
+            best.t = tmax
+    return best, tn, tf, inv, pad
 
 
 @wp.func
@@ -849,11 +852,9 @@ def kdtree_stack(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) ->
     then on every remaining interval is visited (the result is brute force's). Arrays and the ray's
     origin / reciprocal are hoisted out of the loop (one copy per ray). NaN in a pad comparison
     (only inf - inf) visits both children."""
-    best = empty_hit()
-    tn, tf, inv, pad = open_walk(h.lo, h.hi, h.mag, ray, tmin, tmax)
+    best, tn, tf, inv, pad = open_walk(h.lo, h.hi, h.mag, ray, tmin, tmax)
     if not (tn <= tf):
         return best
-    best.t = tmax
     words = h.words
     splits = h.splits
     o = ray.o
@@ -952,11 +953,9 @@ def kdtree_restart(h: KdTree, ray: Ray, tmin: float, tmax: float, any_hit: int) 
     once the best hit lies before every pending sibling's interval (or goes on to the end after a
     grazing hit before its leaf, as in kdtree_stack). Each descent follows the trail first (no
     emptiness tests), then chooses freely."""
-    best = empty_hit()
-    rtn, rtf, inv, pad = open_walk(h.lo, h.hi, h.mag, ray, tmin, tmax)  # the restart node's interval
+    best, rtn, rtf, inv, pad = open_walk(h.lo, h.hi, h.mag, ray, tmin, tmax)  # the restart node's interval
     if not (rtn <= rtf):
         return best
-    best.t = tmax
     words = h.words
     splits = h.splits
     o = ray.o

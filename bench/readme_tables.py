@@ -24,6 +24,7 @@ SECTIONS = {
     "pick": ("docs/benchmark-results.json", "pick", lambda m, d: m.markdown(d)),
     "dynamic": ("docs/dynamic.json", "dynamic", lambda m, d: m.markdown(d)),
     "scale": ("docs/scale/scale.json", "scale", lambda m, d: _no_title(m.markdown(d, "scale.png", "docs/scale/scale.png"))),
+    "scale30": ("docs/scale30/scale.json", "scale", lambda m, d: _no_title(m.markdown(d))),
     "queries": ("docs/queries.json", "queries", lambda m, d: m.markdown(d)),
     "distributed": ("docs/distributed.json", "dask_views", lambda m, d: m.markdown(d)),
     "instances": ("docs/instances.json", "instances", lambda m, d: m.markdown(d)),

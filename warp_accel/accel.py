@@ -349,19 +349,19 @@ def raise_for_bad_rays(bad, rays):
     where = tuple(int(i) for i in np.unravel_index(first, rays.shape)) if len(rays.shape) > 1 else first
     raise ValueError(f"{count} invalid rays; first: ray {where}: {RAY_FLAG_MESSAGES[code]}")
 
-
-
 def _array_bytes(a: wp.array) -> int:
     return int(a.size) * wp.types.type_size_in_bytes(a.dtype)
 
 
 class _LiveBytes:
     """The bytes a build holds in tracked arrays, and their peak (no reference to the structure, so
-    the arrays' finalizers do not keep it alive)."""
+    the arrays' finalizers do not keep it alive); ``inputs``: ids of the arrays counted by
+    Accel.hold_inputs."""
 
     def __init__(self):
         self.now = 0
         self.peak = 0
+        self.inputs = set()
 
     def take(self, nbytes: int):
         self.now += nbytes
@@ -369,6 +369,7 @@ class _LiveBytes:
 
     def release(self, nbytes: int):
         self.now -= nbytes
+
 
 class Accel:
     """Base of every structure. Subclasses implement ``_build()`` which sets ``self.handle`` (a
@@ -449,12 +450,21 @@ class Accel:
         return self.hold(a)
 
     def hold(self, *arrays):
-        """Counts arrays made elsewhere (the scene's, clones) as live for this build until they are
-        collected; each array once. Returns the first."""
+        """Counts arrays the build made without ``alloc`` as live until they are collected; each array
+        once. Returns the first."""
         for a in arrays:
-            mark = getattr(a, "_budget_release", None)
-            if mark is None or mark[0] is not self._live:
+            if getattr(a, "_budget_release", None) is None:
                 a._budget_release = (self._live, weakref.finalize(a, self._live.release, _array_bytes(a)))
+                self._live.take(_array_bytes(a))
+        return arrays[0] if arrays else None
+
+    def hold_inputs(self, *arrays):
+        """Counts arrays the build reads but may not own (the scene's cached vertices, which outlive it)
+        as live for the whole build, each once, without a finalizer: repeated builds on one scene do
+        not pile finalizers on its arrays. Returns the first."""
+        for a in arrays:
+            if id(a) not in self._live.inputs:
+                self._live.inputs.add(id(a))
                 self._live.take(_array_bytes(a))
         return arrays[0] if arrays else None
 

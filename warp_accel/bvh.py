@@ -287,7 +287,7 @@ class BvhAccel(Accel):
                 parallel.run_interleaved(part, m, part_threads, min_per_thread=1)
 
         max_nodes = max(1, 2 * n - 1)
-        verts = self.hold(self.scene.tri_verts_array(dev))
+        verts = self.hold_inputs(self.scene.tri_verts_array(dev))
 
         # --- per-triangle boxes and centroids, root bounds
         def alloc():
@@ -474,7 +474,7 @@ class BvhAccel(Accel):
 
         # --- triangles in leaf order (one copy, in the layout of triangle_test)
         src = timed("reorder", self.triangles)
-        self.hold(src.data)
+        self.hold_inputs(src.data)
         tris = K.Triangles()
         tris.fast = src.fast
         tris.data = self.alloc(3 * n, wp.vec3, "tris.data")

@@ -173,7 +173,7 @@ class IrregularGridAccel(Accel):
         tris = self.triangles()
         verts = self.scene.tri_verts_array(dev)  # (v0, v1, v2) whatever the triangle test
         self._verts = verts
-        self.hold(tris.data, verts)  # read by every pass
+        self.hold_inputs(tris.data, verts)  # read by every pass
 
         with self.timed_pass("scene_box"):
             info = self._scene_box(verts, n)

@@ -141,7 +141,7 @@ class KdTreeAccel(Accel):
     def _build(self):
         dev = self.device
         n = self.scene.num_triangles
-        verts = self.hold(self.scene.tri_verts_array(dev))
+        verts = self.hold_inputs(self.scene.tri_verts_array(dev))
         p = self.param
         nb = p("bins")
         max_depth = self.max_depth()

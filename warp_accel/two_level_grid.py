@@ -87,7 +87,7 @@ class TwoLevelGridAccel(Accel):
         n = self.scene.num_triangles
         tris = self.triangles()
         verts = self.scene.tri_verts_array(dev)  # the build always reads (v0, v1, v2)
-        self.hold(tris.data, verts)  # read by every pass
+        self.hold_inputs(tris.data, verts)  # read by every pass
 
         # 1. scene box and top grid (grid_common.grid_setup: padded box, Cleary's resolution)
         with self.timed_pass("top_grid"):
